@@ -1,0 +1,117 @@
+"""Action DiT: decodes the velocity of a noisy action chunk (flow matching).
+
+  ActionDiT(cfg)(x_tau (B, H, action_dim), tau (B,), context (B, N_c, W_c), P (B, d_p))
+    -> velocity (B, H, action_dim)
+
+Each of the H noisy actions is one token: Linear(action_dim -> W) + a learned position.
+The conditioning vector c = TimestepMLP(sinusoid(tau)) + Linear(P) drives every block
+through adaLN-Zero (shift/scale/gate, zero-initialised, as in DiT). The context tokens
+(A' from HRC, plus M when AIMG runs without HRC) enter as set by ``cfg.condition``:
+  "prefix" (default) - projected to W, given a learned position, and prepended to the
+                        action tokens; full (bidirectional) self-attention; only the
+                        action tokens are read out.
+  "add"              - projected and added to the action token of the same horizon.
+  "cross"            - a cross-attention sub-layer in every block.
+The final layer is an adaLN-modulated LayerNorm and a zero-initialised Linear.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mw_jax.attention import MultiHeadAttention
+from mw_jax.config import DiTConfig
+
+
+def timestep_sinusoid(tau, dim: int = 256, scale: float = 1000.0):
+    """tau (B,) in [0, 1] -> (B, dim) sinusoidal features of ``scale * tau``."""
+    half = dim // 2
+    freqs = jnp.exp(-math.log(10_000.0) * jnp.arange(half, dtype=jnp.float32) / half)
+    args = scale * tau.astype(jnp.float32)[:, None] * freqs[None]
+    return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+
+
+def modulate(x, shift, scale):
+    return x * (1.0 + scale[:, None]) + shift[:, None]
+
+
+class DiTBlock(nn.Module):
+    width: int
+    num_heads: int
+    mlp_ratio: int
+    cross: bool = False
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, c, ctx=None):
+        W = self.width
+        mods = nn.Dense(6 * W, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
+                        name="adaln")(nn.silu(c))
+        shift1, scale1, gate1, shift2, scale2, gate2 = jnp.split(mods, 6, axis=-1)
+        ln = lambda name: nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,  # noqa: E731
+                                       dtype=jnp.float32, name=name)
+        h = modulate(ln("norm1")(x), shift1, scale1).astype(self.dtype)
+        h = MultiHeadAttention(W, self.num_heads, self.dtype, name="attn")(h, h)
+        x = x + gate1[:, None] * h.astype(jnp.float32)
+        if self.cross:
+            h = nn.LayerNorm(epsilon=1e-6, dtype=jnp.float32, name="norm_cross")(x).astype(self.dtype)
+            x = x + MultiHeadAttention(W, self.num_heads, self.dtype, zero_init_out=True,
+                                       name="cross_attn")(h, ctx).astype(jnp.float32)
+        h = modulate(ln("norm2")(x), shift2, scale2).astype(self.dtype)
+        h = nn.Dense(self.mlp_ratio * W, dtype=self.dtype, name="fc1")(h)
+        h = nn.Dense(W, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=True))
+        return x + gate2[:, None] * h.astype(jnp.float32)
+
+
+class ActionDiT(nn.Module):
+    cfg: DiTConfig
+    action_dim: int
+    horizon: int
+    dtype: Any = jnp.float32
+    remat: str = "none"
+
+    @nn.compact
+    def __call__(self, x_tau, tau, context, P):
+        c_ = self.cfg
+        W = c_.width
+        B, H, _ = x_tau.shape
+        x = nn.Dense(W, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype)).astype(jnp.float32)
+        x = x + self.param("action_pos", nn.initializers.normal(0.02), (self.horizon, W))[None, :H]
+        ctx = nn.Dense(W, dtype=self.dtype, name="context_in")(context).astype(jnp.float32)
+
+        t = timestep_sinusoid(tau)
+        t = nn.Dense(W, dtype=jnp.float32, name="time_fc1")(t)
+        t = nn.Dense(W, dtype=jnp.float32, name="time_fc2")(nn.silu(t))
+        c = t + nn.Dense(W, dtype=jnp.float32, name="proprio_in")(P.astype(jnp.float32))
+
+        n_ctx = ctx.shape[1]
+        if c_.condition == "prefix":
+            ctx = ctx + self.param("context_pos", nn.initializers.normal(0.02), (n_ctx, W))[None]
+            x = jnp.concatenate([ctx, x], axis=1)
+        elif c_.condition == "add":
+            x = x + ctx.reshape(B, -1, H, W).sum(axis=1)  # [A'; M] both add per horizon
+
+        block = DiTBlock
+        if self.remat != "none":
+            policy = (jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+                      if self.remat == "dots" else None)
+            block = nn.remat(DiTBlock, policy=policy)
+        cross_ctx = ctx.astype(self.dtype) if c_.condition == "cross" else None
+        for i in range(c_.depth):
+            x = block(W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype,
+                      name=f"block_{i}")(x, c, cross_ctx)
+
+        x = x[:, -H:]
+        shift, scale = jnp.split(
+            nn.Dense(2 * W, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
+                     name="final_adaln")(nn.silu(c)), 2, axis=-1)
+        x = modulate(nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,
+                                  dtype=jnp.float32, name="final_norm")(x), shift, scale)
+        out = nn.Dense(self.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
+                       name="action_out")(x)
+        return out
