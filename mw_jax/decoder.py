@@ -1,0 +1,150 @@
+"""Qwen2 causal decoder (the InternVL3-2B language model), Flax linen.
+
+Matches ``transformers.Qwen2Model`` (+ ``lm_head``): GQA self-attention with qkv bias and
+no o_proj bias, RoPE (theta = cfg.rope_theta) in the rotate_half layout, SiLU-gated MLP,
+pre-norm RMSNorm computed in float32, a final RMSNorm.
+
+Methods (params shared through setup()):
+  embed(ids (B, L) int)                                    -> (B, L, D)
+  __call__(inputs_embeds (B, L, D), attention_mask (B, L) bool, position_ids (B, L) int)
+                                                           -> (B, L, D) after the final norm
+  logits(h (B, L, D))                                      -> (B, L, V) float32
+
+Parameter tree (names follow transformers):
+  embed_tokens/embedding (V, D), norm/scale (D,), lm_head/kernel (D, V) (only if untied and
+  cfg.with_lm_head), layers_<i>/{input_layernorm, post_attention_layernorm}/scale (D,),
+  layers_<i>/self_attn/{q_proj (D, Hq*hd) +bias, k_proj, v_proj (D, Hkv*hd) +bias,
+  o_proj (Hq*hd, D)}, layers_<i>/mlp/{gate_proj, up_proj (D, F), down_proj (F, D)}.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mw_jax.config import DecoderConfig
+from mw_jax.vision import INIT_STD, RMSNorm, dense, remat_block
+
+
+def rope_cos_sin(position_ids, head_dim: int, theta: float, dtype):
+    """position_ids (B, L) -> cos, sin (B, L, head_dim) in ``dtype`` (rotate_half layout)."""
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+    freqs = position_ids.astype(jnp.float32)[..., None] * inv_freq
+    emb = jnp.concatenate([freqs, freqs], axis=-1)
+    return jnp.cos(emb).astype(dtype), jnp.sin(emb).astype(dtype)
+
+
+def rotate_half(x):
+    h = x.shape[-1] // 2
+    return jnp.concatenate([-x[..., h:], x[..., :h]], axis=-1)
+
+
+def apply_rope(x, cos, sin):
+    """x (B, L, H, hd); cos/sin (B, L, hd)."""
+    cos, sin = cos[:, :, None, :], sin[:, :, None, :]
+    return x * cos + rotate_half(x) * sin
+
+
+class Qwen2Attention(nn.Module):
+    """x (B, L, D), mask (B, 1, L, L) bool, cos/sin (B, L, hd) -> (B, L, D)."""
+
+    cfg: DecoderConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, cos, sin):
+        c = self.cfg
+        b, l, _ = x.shape
+        hd = c.head_dim
+        q = dense(c.num_heads * hd, self.dtype, "q_proj")(x).reshape(b, l, c.num_heads, hd)
+        k = dense(c.num_kv_heads * hd, self.dtype, "k_proj")(x).reshape(b, l, c.num_kv_heads, hd)
+        v = dense(c.num_kv_heads * hd, self.dtype, "v_proj")(x).reshape(b, l, c.num_kv_heads, hd)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        o = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd ** -0.5)
+        return dense(c.hidden_size, self.dtype, "o_proj", use_bias=False)(o.reshape(b, l, -1))
+
+
+class Qwen2MLP(nn.Module):
+    cfg: DecoderConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        f = self.cfg.intermediate_size
+        g = dense(f, self.dtype, "gate_proj", use_bias=False)(x)
+        u = dense(f, self.dtype, "up_proj", use_bias=False)(x)
+        return dense(self.cfg.hidden_size, self.dtype, "down_proj", use_bias=False)(jax.nn.silu(g) * u)
+
+
+class Qwen2Block(nn.Module):
+    """Pre-norm decoder layer. x (B, L, D) -> (B, L, D)."""
+
+    cfg: DecoderConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, mask, cos, sin):
+        eps = self.cfg.rms_norm_eps
+        x = x + Qwen2Attention(self.cfg, self.dtype, name="self_attn")(
+            RMSNorm(eps, name="input_layernorm")(x), mask, cos, sin)
+        return x + Qwen2MLP(self.cfg, self.dtype, name="mlp")(RMSNorm(eps, name="post_attention_layernorm")(x))
+
+
+class Qwen2Decoder(nn.Module):
+    """Qwen2 decoder; see the module docstring for the methods and shapes.
+
+    Attributes:
+      cfg: DecoderConfig.
+      dtype: compute dtype (params stay float32; logits are returned in float32).
+      remat: "none" | "full" | "dots", applied to every block.
+    """
+
+    cfg: DecoderConfig
+    dtype: Any = jnp.float32
+    remat: str = "none"
+
+    def setup(self):
+        c = self.cfg
+        self.embed_tokens = nn.Embed(c.vocab_size, c.hidden_size, dtype=self.dtype, param_dtype=jnp.float32,
+                                     embedding_init=nn.initializers.normal(INIT_STD))
+        block = remat_block(Qwen2Block, self.remat)
+        self.layers = [block(c, self.dtype) for _ in range(c.num_layers)]
+        self.norm = RMSNorm(c.rms_norm_eps)
+        if c.with_lm_head and not c.tie_word_embeddings:
+            self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, param_dtype=jnp.float32,
+                                    kernel_init=nn.initializers.normal(INIT_STD))
+
+    def embed(self, ids):
+        """ids (B, L) int -> (B, L, D) in ``dtype``."""
+        return self.embed_tokens(ids)
+
+    def __call__(self, inputs_embeds, attention_mask, position_ids):
+        """inputs_embeds (B, L, D), attention_mask (B, L) bool (False = padding), position_ids (B, L).
+
+        Returns the last hidden state after the final RMSNorm, (B, L, D). Rows at padded
+        query positions are defined (finite) but meaningless.
+        """
+        b, l, _ = inputs_embeds.shape
+        attention_mask = attention_mask.astype(bool)
+        causal = jnp.tril(jnp.ones((l, l), dtype=bool))
+        mask = causal[None, None] & attention_mask[:, None, None, :]  # (B, 1, L, L)
+        cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
+        x = inputs_embeds.astype(self.dtype)
+        for layer in self.layers:
+            x = layer(x, mask, cos, sin)
+        x = self.norm(x)
+        if self.is_initializing() and self.cfg.with_lm_head and not self.cfg.tie_word_embeddings:
+            self.lm_head(x[:, :1])  # create lm_head params when initialised through __call__
+        return x
+
+    def logits(self, h):
+        """h (B, L, D) -> (B, L, V) float32 (tied to embed_tokens when cfg.tie_word_embeddings)."""
+        if self.cfg.tie_word_embeddings:
+            return self.embed_tokens.attend(h.astype(self.dtype)).astype(jnp.float32)
+        if not self.cfg.with_lm_head:
+            raise ValueError("Qwen2Decoder.logits: the config has with_lm_head=False and untied embeddings, "
+                             "so there is no output head")
+        return self.lm_head(h).astype(jnp.float32)

@@ -1,0 +1,183 @@
+"""InternViT vision encoder (the InternVL3 vision tower), Flax linen.
+
+Matches ``transformers.models.internvl.modeling_internvl.InternVLVisionModel`` with
+``norm_type="layer_norm"`` and ``use_mean_pooling=True`` (no final norm), which is what
+InternVL3-2B ships:
+
+  pixel_values (B, S, S, 3) NHWC, ImageNet-normalised, S = cfg.image_size
+  -> patch conv (p x p, stride p, bias)                 (B, g*g, C)      g = S / p
+  -> [CLS | patches] + absolute position embeddings      (B, 1 + g*g, C)
+  -> num_layers x pre-norm block:
+        x = x + ls1 * Attn(LN(x))       (qkv bias, optional qk RMSNorm over full width)
+        x = x + ls2 * MLP(LN(x))        (fc1 -> erf GELU -> fc2)
+  -> last hidden state (B, 1 + g*g, C), CLS included.
+
+Parameters are float32; matmuls run in ``dtype``; LayerNorm/RMSNorm statistics and the
+attention softmax are computed in float32.
+
+Parameter tree (names follow transformers so that weight conversion is a rename):
+  patch_embedding/{kernel (p,p,3,C), bias (C,)}, cls_token (1,1,C),
+  position_embedding (1, 1+g*g, C),
+  layers_<i>/{layernorm_before, layernorm_after}/{scale, bias} (C,),
+  layers_<i>/attention/{q_proj,k_proj,v_proj,projection_layer}/{kernel (C,C), bias (C,)},
+  layers_<i>/attention/{q_norm,k_norm}/scale (C,)  (only with use_qk_norm),
+  layers_<i>/{lambda_1, lambda_2} (C,), layers_<i>/mlp/{fc1 (C,F), fc2 (F,C)}.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mw_jax.config import VisionConfig
+
+INIT_STD = 0.02
+
+
+def as_dtype(dtype: Any):
+    """``"bfloat16"`` / ``jnp.bfloat16`` / ``np.dtype`` -> jnp dtype."""
+    return jnp.dtype(dtype)
+
+
+def remat_block(cls, remat: str):
+    """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots")."""
+    if remat == "none":
+        return cls
+    if remat == "full":
+        return nn.remat(cls)
+    if remat == "dots":
+        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+    raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
+
+
+def dense(features: int, dtype, name: str, use_bias: bool = True) -> nn.Dense:
+    return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
+                    kernel_init=nn.initializers.normal(INIT_STD), name=name)
+
+
+class RMSNorm(nn.Module):
+    """x * rsqrt(mean(x^2) + eps) in float32, cast back to the input dtype, times ``scale``.
+
+    Same operation order as transformers' Qwen2RMSNorm / InternVLVisionRMSNorm.
+    """
+
+    eps: float = 1e-6
+
+    @nn.compact
+    def __call__(self, x):
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), jnp.float32)
+        in_dtype = x.dtype
+        xf = x.astype(jnp.float32)
+        xf = xf * jax.lax.rsqrt(jnp.mean(xf * xf, axis=-1, keepdims=True) + self.eps)
+        return (scale.astype(in_dtype) * xf.astype(in_dtype)).astype(in_dtype)
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm with float32 statistics (two-pass variance); params scale/bias; output in ``dtype``."""
+
+    eps: float = 1e-6
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        xf = x.astype(jnp.float32)
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        xc = xf - mean
+        var = jnp.mean(xc * xc, axis=-1, keepdims=True)
+        y = xc * jax.lax.rsqrt(var + self.eps) * scale + bias
+        return y.astype(self.dtype)
+
+
+class VisionAttention(nn.Module):
+    """Bidirectional MHA. x (B, T, C) -> (B, T, C)."""
+
+    cfg: VisionConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c, h = self.cfg.hidden_size, self.cfg.num_heads
+        b, t, _ = x.shape
+        q = dense(c, self.dtype, "q_proj", self.cfg.qkv_bias)(x)
+        k = dense(c, self.dtype, "k_proj", self.cfg.qkv_bias)(x)
+        v = dense(c, self.dtype, "v_proj", self.cfg.qkv_bias)(x)
+        if self.cfg.use_qk_norm:
+            q = RMSNorm(1e-6, name="q_norm")(q)
+            k = RMSNorm(1e-6, name="k_norm")(k)
+        q, k, v = (a.reshape(b, t, h, c // h) for a in (q, k, v))
+        o = jax.nn.dot_product_attention(q, k, v, scale=(c // h) ** -0.5)
+        return dense(c, self.dtype, "projection_layer")(o.reshape(b, t, c))
+
+
+class VisionMLP(nn.Module):
+    cfg: VisionConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        x = dense(self.cfg.mlp_dim, self.dtype, "fc1")(x)
+        x = jax.nn.gelu(x, approximate=False)
+        return dense(self.cfg.hidden_size, self.dtype, "fc2")(x)
+
+
+class VisionBlock(nn.Module):
+    """x + ls1 * Attn(LN(x)); x + ls2 * MLP(LN(x)). x (B, T, C) -> (B, T, C)."""
+
+    cfg: VisionConfig
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        c, eps = self.cfg.hidden_size, self.cfg.layer_norm_eps
+        ls_init = nn.initializers.constant(self.cfg.layer_scale_init)
+        lambda_1 = self.param("lambda_1", ls_init, (c,), jnp.float32)
+        lambda_2 = self.param("lambda_2", ls_init, (c,), jnp.float32)
+        a = VisionAttention(self.cfg, self.dtype, name="attention")(
+            LayerNorm(eps, self.dtype, name="layernorm_before")(x))
+        x = x + lambda_1.astype(self.dtype) * a
+        m = VisionMLP(self.cfg, self.dtype, name="mlp")(LayerNorm(eps, self.dtype, name="layernorm_after")(x))
+        return x + lambda_2.astype(self.dtype) * m
+
+
+class InternViT(nn.Module):
+    """InternViT. ``__call__(pixel_values (B,S,S,3)) -> (B, 1 + (S/p)^2, C)`` incl. CLS.
+
+    Attributes:
+      cfg: VisionConfig.
+      dtype: compute dtype (params stay float32).
+      remat: "none" | "full" | "dots", applied to every block.
+    """
+
+    cfg: VisionConfig
+    dtype: Any = jnp.float32
+    remat: str = "none"
+
+    def setup(self):
+        c, p, g = self.cfg.hidden_size, self.cfg.patch_size, self.cfg.grid
+        self.patch_embedding = nn.Conv(c, kernel_size=(p, p), strides=(p, p), padding="VALID",
+                                       dtype=self.dtype, param_dtype=jnp.float32,
+                                       kernel_init=nn.initializers.normal(INIT_STD))
+        self.cls_token = self.param("cls_token", nn.initializers.normal(INIT_STD), (1, 1, c), jnp.float32)
+        self.position_embedding = self.param("position_embedding", nn.initializers.normal(INIT_STD),
+                                             (1, 1 + g * g, c), jnp.float32)
+        block = remat_block(VisionBlock, self.remat)
+        self.layers = [block(self.cfg, self.dtype) for _ in range(self.cfg.num_layers)]
+
+    def __call__(self, pixel_values):
+        s = self.cfg.image_size
+        if pixel_values.ndim != 4 or pixel_values.shape[1:] != (s, s, 3):
+            raise ValueError(f"pixel_values must be (B, {s}, {s}, 3), got {pixel_values.shape}")
+        x = self.patch_embedding(pixel_values.astype(self.dtype))  # (B, g, g, C)
+        b = x.shape[0]
+        x = x.reshape(b, -1, x.shape[-1])
+        cls = jnp.broadcast_to(self.cls_token.astype(self.dtype), (b, 1, x.shape[-1]))
+        x = jnp.concatenate([cls, x], axis=1) + self.position_embedding.astype(self.dtype)
+        for layer in self.layers:
+            x = layer(x)
+        return x
