@@ -1,0 +1,261 @@
+"""Weight loading: errors, cache behaviour, export round trip, sharding, policy merge (CPU)."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mw_jax import weights as W
+from mw_jax.weights import WeightLoadError, export_internvl, load_internvl, merge_into_policy
+
+torch = pytest.importorskip("torch")
+
+
+def _hf_model(tie=False):
+    from transformers import InternVLConfig, InternVLForConditionalGeneration
+
+    torch.manual_seed(0)
+    cfg = InternVLConfig(
+        vision_config=dict(hidden_size=64, num_hidden_layers=2, num_attention_heads=4, intermediate_size=128,
+                           image_size=56, patch_size=7, attention_bias=True, use_qk_norm=False),
+        text_config=dict(model_type="qwen2", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=512,
+                         rope_theta=1e4, tie_word_embeddings=tie),
+        image_token_id=4, image_seq_length=16, downsample_ratio=0.5, tie_word_embeddings=tie)
+    return InternVLForConditionalGeneration(cfg).eval()
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ckpt") / "hf"
+    _hf_model().save_pretrained(d)
+    return d
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _rewrite(path, edit):
+    """Rewrite a safetensors file through edit(dict of numpy) -> dict."""
+    from safetensors.numpy import load_file, save_file
+
+    save_file(edit(load_file(str(path))), str(path))
+
+
+def _cache_empty(cache):
+    return not cache.exists() or not any(cache.iterdir())
+
+
+def test_cache_hit_and_invalidation(ckpt, tmp_path):
+    src = _copy(ckpt, tmp_path / "src")
+    cache = tmp_path / "cache"
+    n0 = W.STATS["conversions"]
+    cfg, p1 = load_internvl(src, cache_dir=cache)
+    assert W.STATS["conversions"] == n0 + 1
+    entries = [e for e in cache.iterdir()]
+    assert len(entries) == 1 and (entries[0] / "COMPLETE").exists()
+    hits = W.STATS["cache_hits"]
+    cfg2, p2 = load_internvl(src, cache_dir=cache)
+    assert W.STATS["conversions"] == n0 + 1 and W.STATS["cache_hits"] == hits + 1  # no conversion
+    assert cfg2 == cfg
+    jax.tree.map(np.testing.assert_array_equal, p1, p2)
+    assert all(isinstance(x, np.ndarray) and x.dtype == np.float32 for x in jax.tree.leaves(p2))
+    # a changed source invalidates: new weights with a new mtime
+    _rewrite(src / "model.safetensors", lambda d: {**d, "language_model.model.norm.weight":
+                                                    d["language_model.model.norm.weight"] * 2})
+    _, p3 = load_internvl(src, cache_dir=cache)
+    assert W.STATS["conversions"] == n0 + 2
+    np.testing.assert_allclose(p3["decoder"]["norm"]["scale"], 2 * p1["decoder"]["norm"]["scale"])
+    assert len([e for e in cache.iterdir() if not e.name.startswith(".")]) == 1  # stale entry dropped
+    # a changed config.json invalidates too
+    c = json.loads((src / "config.json").read_text())
+    c["text_config"]["rms_norm_eps"] = 1e-5
+    (src / "config.json").write_text(json.dumps(c))
+    cfg4, _ = load_internvl(src, cache_dir=cache)
+    assert W.STATS["conversions"] == n0 + 3 and cfg4.model.decoder.rms_norm_eps == 1e-5
+    # bfloat16 params are a separate entry
+    _, pb = load_internvl(src, cache_dir=cache, dtype=jnp.bfloat16)
+    assert pb["decoder"]["norm"]["scale"].dtype == jnp.bfloat16
+
+
+def test_crash_during_cache_write_leaves_nothing(ckpt, tmp_path, monkeypatch):
+    import orbax.checkpoint as ocp
+
+    cache = tmp_path / "cache"
+
+    def boom(self, *a, **k):
+        raise KeyboardInterrupt("simulated crash")
+
+    monkeypatch.setattr(ocp.PyTreeCheckpointer, "save", boom)
+    with pytest.raises(KeyboardInterrupt):
+        load_internvl(ckpt, cache_dir=cache)
+    assert _cache_empty(cache)
+
+
+def _expect_error(src, cache, *fragments, **kw):
+    with pytest.raises(WeightLoadError) as ei:
+        load_internvl(src, cache_dir=cache, **kw)
+    msg = str(ei.value)
+    for f in fragments:
+        assert f in msg, (f, msg)
+    assert _cache_empty(cache), "nothing may be cached on error"
+    return ei.value
+
+
+def test_missing_unexpected_and_mismatched_keys(ckpt, tmp_path):
+    src = _copy(ckpt, tmp_path / "src")
+    cache = tmp_path / "cache"
+
+    def edit(d):
+        d = dict(d)
+        d.pop("vision_tower.encoder.layer.1.mlp.fc2.bias")
+        d["vision_tower.encoder.layer.0.extra.weight"] = np.zeros((3, 5), np.float32)
+        return d
+
+    _rewrite(src / "model.safetensors", edit)
+    c = json.loads((src / "config.json").read_text())
+    c["text_config"]["intermediate_size"] = 96
+    (src / "config.json").write_text(json.dumps(c))
+    e = _expect_error(src, cache, "missing keys", "vision_tower.encoder.layer.1.mlp.fc2.bias (64,)",
+                      "unexpected keys", "vision_tower.encoder.layer.0.extra.weight (3, 5)",
+                      "shape mismatches", "language_model.model.layers.0.mlp.gate_proj.weight: checkpoint (128, 64) "
+                      "vs model (96, 64)")
+    assert len(e.missing) == 1 and len(e.unexpected) == 1 and len(e.mismatched) == 2 * 3
+
+
+def test_truncated_and_corrupt_files_named(ckpt, tmp_path):
+    src = _copy(ckpt, tmp_path / "src")
+    f = src / "model.safetensors"
+    data = f.read_bytes()
+    f.write_bytes(data[:-100])
+    _expect_error(src, tmp_path / "cache", "model.safetensors", "truncated")
+    f.write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json}......" + data[100:])
+    _expect_error(src, tmp_path / "cache", "model.safetensors", "corrupt")
+
+
+def test_unknown_key_format(tmp_path, ckpt):
+    src = _copy(ckpt, tmp_path / "src")
+    _rewrite(src / "model.safetensors", lambda d: {"foo." + k: v for k, v in d.items()})
+    _expect_error(src, tmp_path / "cache", "unrecognised checkpoint key format", "foo")
+
+
+def test_pickle_refused_unless_allowed(ckpt, tmp_path):
+    from safetensors.numpy import load_file
+
+    src = tmp_path / "pk"
+    src.mkdir()
+    shutil.copy(ckpt / "config.json", src / "config.json")
+    sd = {k: torch.from_numpy(v) for k, v in load_file(str(ckpt / "model.safetensors")).items()}
+    sd = {k: (v.to(torch.bfloat16) if "norm" in k else v) for k, v in sd.items()}  # mixed dtypes
+    torch.save(sd, src / "pytorch_model.bin")
+    cache = tmp_path / "cache"
+    _expect_error(src, cache, "pickle", "allow_pickle=True", "pytorch_model.bin")
+    _, p = load_internvl(src, allow_pickle=True, use_cache=False)
+    _, ref = load_internvl(ckpt, use_cache=False)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-2, atol=1e-2), p, ref)
+
+
+@functools.lru_cache(maxsize=None)
+def _tiny_flax(tie=False):
+    from mw_jax.config import load_config
+    from mw_jax.config import replace as cfg_replace
+    from mw_jax.vlm import VLM
+
+    cfg = cfg_replace(load_config("tiny"), **{"model.decoder.tie_word_embeddings": tie,
+                                               "model.decoder.with_lm_head": True,
+                                               "model.vision.use_qk_norm": True})
+    m = cfg.model
+    vlm = VLM(m, 4)
+    l = m.num_visual_tokens + 6
+    tok = np.full((1, l), 9, np.int32)
+    tok[0, 1:1 + m.num_visual_tokens] = m.image_token_id
+    px = np.zeros((1, 56, 56, 3), np.float32)
+    # random params straight from the expected shapes (no init compile); non-trivial layer
+    # scales and norms so the round trip checks them
+    rng = np.random.default_rng(0)
+    shapes = W.expected_param_shapes(m)
+    params = jax.tree.map(lambda s: (0.1 * rng.standard_normal(s)).astype(np.float32), shapes,
+                          is_leaf=lambda x: isinstance(x, tuple))
+    params["action_queries"] = np.zeros((4, m.decoder.hidden_size), np.float32)
+    variables = {"params": params}
+    init_shapes = jax.eval_shape(vlm.init, jax.random.PRNGKey(0), px, tok, np.ones((1, l), bool))
+    assert jax.tree.map(lambda x: x.shape, init_shapes) == jax.tree.map(lambda x: x.shape, variables)
+    return cfg, vlm, variables
+
+
+@pytest.mark.parametrize("tie", [False, True])
+def test_export_roundtrip_transformers(tmp_path, tie):
+    from transformers import InternVLForConditionalGeneration
+
+    from mw_jax.vlm import VLM
+
+    cfg, vlm, variables = _tiny_flax(tie)
+    out = export_internvl(variables, cfg, tmp_path / "export")
+    model = InternVLForConditionalGeneration.from_pretrained(out).eval()
+    m = cfg.model
+    b, l = 2, m.num_visual_tokens + 8
+    tok = (np.arange(b * l).reshape(b, l) % 200 + 10).astype(np.int32)
+    tok[:, 2:2 + m.num_visual_tokens] = m.image_token_id
+    mask = np.ones((b, l), bool)
+    px = np.random.default_rng(0).standard_normal((b, 56, 56, 3)).astype(np.float32)
+    logits, _ = jax.jit(lambda v, *a: vlm.apply(v, *a, method=VLM.encode_logits))(variables, px, tok, mask)
+    with torch.no_grad():
+        ref = model(input_ids=torch.tensor(tok, dtype=torch.long),
+                    pixel_values=torch.tensor(px.transpose(0, 3, 1, 2).copy()),
+                    attention_mask=torch.tensor(mask, dtype=torch.long)).logits.numpy()
+    assert np.abs(np.asarray(logits) - ref).max() <= 1e-5
+    # and back: load_internvl(export) == the original params
+    cfg2, p2 = load_internvl(out, use_cache=False, base=cfg)
+    assert cfg2.model == cfg.model
+    jax.tree.map(np.testing.assert_array_equal, p2,
+                 {k: variables["params"][k] for k in ("vision", "projector", "decoder")})
+
+
+def test_sharded_bf16_export_and_tie_when_head_absent(tmp_path):
+    cfg, _, variables = _tiny_flax(tie=False)
+    out = tmp_path / "sharded"
+    export_internvl(variables, cfg, out, dtype=jnp.bfloat16, max_shard_bytes=60_000)
+    idx = json.loads((out / "model.safetensors.index.json").read_text())
+    shards = sorted(set(idx["weight_map"].values()))
+    assert len(shards) > 2 and all((out / s).exists() for s in shards)
+    _, p = load_internvl(out, use_cache=False, base=cfg)
+    ref = {k: variables["params"][k] for k in ("vision", "projector", "decoder")}
+    jax.tree.map(lambda a, r: np.testing.assert_array_equal(
+        a, np.asarray(r).astype(jnp.bfloat16).astype(np.float32)), p, ref)
+    # a missing shard is named
+    os.rename(out / shards[-1], out / "gone")
+    _expect_error(out, tmp_path / "cache", shards[-1])
+    os.rename(out / "gone", out / shards[-1])
+    # lm_head absent -> tied to the embedding
+    head_file = idx["weight_map"]["language_model.lm_head.weight"]
+    del idx["weight_map"]["language_model.lm_head.weight"]
+    (out / "model.safetensors.index.json").write_text(json.dumps(idx))
+    _rewrite(out / head_file, lambda d: {k: v for k, v in d.items() if k != "language_model.lm_head.weight"})
+    cfg3, p3 = load_internvl(out, use_cache=False, base=cfg)
+    assert cfg3.model.decoder.tie_word_embeddings and "lm_head" not in p3["decoder"]
+
+
+def test_expected_shapes_match_init_and_merge_into_policy():
+    cfg, _, variables = _tiny_flax(tie=False)
+    got = jax.tree.map(lambda x: tuple(x.shape), {k: variables["params"][k] for k in ("vision", "projector",
+                                                                                       "decoder")})
+    assert got == W.expected_param_shapes(cfg.model)
+    policy = {"params": {"vlm": jax.tree.map(jnp.zeros_like, variables["params"]), "dit": {"w": jnp.ones(3)}}}
+    merged = merge_into_policy(policy, variables)
+    for k in ("vision", "projector", "decoder"):
+        jax.tree.map(np.testing.assert_array_equal, merged["params"]["vlm"][k], variables["params"][k])
+    np.testing.assert_array_equal(merged["params"]["vlm"]["action_queries"], 0)  # kept
+    assert merged["params"]["dit"]["w"].shape == (3,)
+    bad = jax.tree.map(lambda x: x, variables["params"])
+    bad["decoder"] = dict(bad["decoder"], norm={"scale": jnp.ones(7)})
+    with pytest.raises(WeightLoadError, match="vlm/decoder/norm/scale: policy"):
+        merge_into_policy(policy, {"params": bad})
