@@ -1,0 +1,427 @@
+"""Sharded training: TrainState, optimizer, the jitted step and the training loop.
+
+* :class:`TrainState` ``(step, params, opt_state, rng)`` is a pytree. Parameters are float32
+  masters; the policy casts to ``cfg.model.dtype`` internally for compute.
+* :func:`make_optimizer`: global-norm clipping then AdamW (optax defaults b1 0.9, b2 0.999,
+  eps 1e-8; weight decay on arrays of rank >= 2 only), learning rate linear warm-up over
+  ``train.warmup_steps`` then constant or cosine decay to 0 at ``train.steps``.
+* :func:`make_train_step` builds ``jax.eval_shape(init)`` -> shardings (by
+  :mod:`mw_jax.sharding` rules) -> ``jax.jit(init, out_shardings=...)`` and one
+  ``jax.jit`` step with explicit in/out shardings that donates the state.
+* :func:`train_loop` runs steps with a tqdm bar, writes metrics every ``log_every``
+  steps to ``metrics.jsonl`` (and TensorBoard when installed), saves through a
+  :class:`mw_jax.checkpoint.Checkpointer`, and stops with :class:`NonFiniteError` at
+  the first non-finite loss or gradient norm, never saving a non-finite state.
+
+Randomness: the per-step key is ``fold_in(state.rng, state.step)``, so a resumed run
+draws exactly the keys an uninterrupted one would. Data: batch ``i`` of the stream is
+a function of (seed, i) only (see :class:`DataSource`), and the number of batches
+consumed is saved with the train state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import pathlib
+import time
+from collections.abc import Callable, Iterator
+from typing import Any, Protocol
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh
+
+from mw_jax import sharding as shd
+from mw_jax.config import Config, ConfigError
+
+log = logging.getLogger(__name__)
+
+LOSS_TERMS = ("loss", "act_loss", "motion_loss")
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss term or the gradient norm became NaN/inf; ``step`` and ``terms`` say where."""
+
+    def __init__(self, step: int, terms: dict[str, float]):
+        self.step = step
+        self.terms = terms
+        bad = ", ".join(f"{k}={v}" for k, v in terms.items() if not math.isfinite(v))
+        ok = ", ".join(f"{k}={v:.6g}" for k, v in terms.items() if math.isfinite(v))
+        super().__init__(
+            f"non-finite value at step {step}: {bad}" + (f" (finite: {ok})" if ok else "")
+            + "; training stopped, the last saved checkpoint is the last good state"
+        )
+
+
+# ----------------------------------------------------------------------------- state / optimizer
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar: number of updates applied
+    params: Any  # float32 master parameters
+    opt_state: Any
+    rng: jax.Array  # uint32[2] base key; step keys are fold_in(rng, step)
+
+
+def make_schedule(train_cfg) -> optax.Schedule:
+    """Linear warm-up to ``learning_rate`` over ``warmup_steps``, then constant or cosine to 0.
+
+    Warm-up starts at ``lr / (warmup_steps + 1)`` (step 0 is not wasted on lr 0).
+    """
+    lr = float(train_cfg.learning_rate)
+    warmup = int(train_cfg.warmup_steps)
+    total = int(train_cfg.steps)
+    kind = train_cfg.schedule
+    if kind not in ("constant", "cosine"):
+        raise ConfigError(f"train.schedule must be 'constant' or 'cosine', got {kind!r}")
+    if warmup < 0:
+        raise ConfigError(f"train.warmup_steps must be >= 0, got {warmup}")
+
+    def schedule(step):
+        step = jnp.asarray(step, jnp.float32)
+        factor = jnp.minimum(1.0, (step + 1.0) / (warmup + 1.0)) if warmup else jnp.float32(1.0)
+        if kind == "cosine":
+            progress = jnp.clip((step - warmup) / max(1, total - warmup), 0.0, 1.0)
+            factor = factor * 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
+        return lr * factor
+
+    return schedule
+
+
+def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay), schedule)."""
+    schedule = make_schedule(train_cfg)
+    decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)  # noqa: E731
+    parts = []
+    if train_cfg.grad_clip and train_cfg.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
+    parts.append(optax.adamw(schedule, weight_decay=train_cfg.weight_decay, mask=decay_mask))
+    return optax.chain(*parts), schedule
+
+
+def _as_float32(tree):
+    return jax.tree_util.tree_map(
+        lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree
+    )
+
+
+def global_norm(tree) -> jax.Array:
+    """sqrt of the sum of squares of all leaves, in float32."""
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def all_finite(tree) -> jax.Array:
+    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+@dataclasses.dataclass
+class TrainStep:
+    """What :func:`make_train_step` builds. All functions are jitted and sharded.
+
+    init(rng) -> TrainState                    random init, created sharded on device
+    init_from_params(params, rng) -> TrainState  e.g. pretrained weights (numpy or arrays)
+    step(state, batch) -> (state, metrics)     donates ``state``; ``batch`` from :meth:`shard`
+    """
+
+    mesh: Mesh
+    init: Callable[[jax.Array], TrainState]
+    init_from_params: Callable[[Any, jax.Array], TrainState]
+    step: Callable[[TrainState, dict], tuple[TrainState, dict]]
+    state_shapes: TrainState  # jax.ShapeDtypeStruct leaves
+    state_shardings: TrainState  # NamedSharding leaves
+    batch_sharding: jax.sharding.NamedSharding
+    optimizer: optax.GradientTransformation
+    schedule: optax.Schedule
+
+    def shard(self, batch: dict) -> dict:
+        """Host-local numpy batch -> global arrays split over the batch axes."""
+        return shd.shard_batch(batch, self.mesh)
+
+    def abstract_state(self) -> TrainState:
+        """ShapeDtypeStructs with target shardings (what checkpoint restore needs)."""
+        return jax.tree_util.tree_map(
+            lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+            self.state_shapes, self.state_shardings,
+        )
+
+    @property
+    def param_shardings(self):
+        return self.state_shardings.params
+
+
+def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = None,
+                    compiler_options: dict[str, Any] | None = None) -> TrainStep:
+    """Sharded init and train step for ``policy`` (``init(rng)``, ``compute_loss(params, batch, rng)``).
+
+    ``rules`` place parameters and optimizer state (default :data:`mw_jax.sharding.DEFAULT_RULES`).
+    ``compiler_options`` go to every ``jax.jit`` (e.g. ``{"xla_backend_optimization_level": 0}``
+    makes CPU compiles ~2x faster in tests).
+    The step's metrics are the policy's (``loss``, ``act_loss``, ``motion_loss``) plus
+    ``grad_norm`` (before clipping), ``param_norm`` and ``lr`` (of the step's update).
+    """
+    rules = shd.DEFAULT_RULES if rules is None else rules
+    shd.check_batch_size(cfg.train.batch_size, mesh)
+    tx, schedule = make_optimizer(cfg.train)
+
+    def state_from_params(params, rng):
+        params = _as_float32(params)
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
+                          rng=rng)
+
+    def init_fn(rng):
+        params_rng, state_rng = jax.random.split(rng)
+        return state_from_params(policy.init(params_rng), state_rng)
+
+    rng_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    state_shapes = jax.eval_shape(init_fn, rng_shape)
+    state_shardings = shd.tree_shardings(state_shapes, mesh, rules)
+    param_shardings = state_shardings.params
+    repl = shd.replicated(mesh)
+    batch_sharding = shd.batch_sharding(mesh)
+
+    def step_fn(state: TrainState, batch):
+        with shd.activation_mesh(mesh):
+            step_rng = jax.random.fold_in(state.rng, state.step)
+
+            def loss_fn(params):
+                return policy.compute_loss(params, batch, step_rng)
+
+            (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+            grads = jax.lax.with_sharding_constraint(grads, param_shardings)
+            updates, opt_state = tx.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
+            metrics = dict(metrics)
+            metrics["loss"] = loss
+            metrics["grad_norm"] = global_norm(grads)
+            metrics["param_norm"] = global_norm(params)
+            metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
+            new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+        return new_state, metrics
+
+    opts = {"compiler_options": compiler_options} if compiler_options else {}
+    init = jax.jit(init_fn, in_shardings=repl, out_shardings=state_shardings, **opts)
+    init_from_params = jax.jit(state_from_params, in_shardings=(param_shardings, repl),
+                               out_shardings=state_shardings, **opts)
+    step = jax.jit(step_fn, in_shardings=(state_shardings, batch_sharding),
+                   out_shardings=(state_shardings, repl), donate_argnums=(0,), **opts)
+    return TrainStep(mesh=mesh, init=init, init_from_params=init_from_params, step=step,
+                     state_shapes=state_shapes, state_shardings=state_shardings,
+                     batch_sharding=batch_sharding, optimizer=tx, schedule=schedule)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+class DataSource(Protocol):
+    """A deterministic batch stream: ``iterate(start)`` yields batches start, start+1, ...
+
+    Batch ``i`` depends only on the source's seed and ``i`` (this host's rows of it),
+    which is what makes resumption exact.
+    """
+
+    def iterate(self, start: int) -> Iterator[dict]: ...
+
+
+@dataclasses.dataclass
+class FakeData:
+    """``policy.fake_batch(batch_size, seed=seed * 1_000_003 + i)``, this host's rows."""
+
+    policy: Any
+    batch_size: int  # global
+    seed: int = 0
+    shard_index: int = 0
+    shard_count: int = 1
+
+    def iterate(self, start: int) -> Iterator[dict]:
+        per_host = self.batch_size // self.shard_count
+        lo = self.shard_index * per_host
+        i = start
+        while True:
+            batch = self.policy.fake_batch(self.batch_size, seed=self.seed * 1_000_003 + i)
+            yield {k: np.asarray(v)[lo:lo + per_host] for k, v in batch.items()}
+            i += 1
+
+
+@dataclasses.dataclass
+class LoaderData:
+    """``mw_jax.dataset.make_loader`` as a :class:`DataSource`.
+
+    The loader is seeded by (seed, epoch) so batch ``i`` is reproducible; if it accepts a
+    ``start_step`` argument it starts there, otherwise the first ``start`` batches are
+    drawn and dropped.
+    """
+
+    make_iterator: Callable[..., Iterator[dict]]  # (start_step: int | None) -> iterator
+    supports_start: bool
+
+    def iterate(self, start: int) -> Iterator[dict]:
+        if self.supports_start:
+            yield from self.make_iterator(start)
+            return
+        it = self.make_iterator(None)
+        for _ in range(start):
+            next(it)
+        yield from it
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+class MetricsWriter:
+    """Appends one JSON object per log step to ``metrics.jsonl``; mirrors to TensorBoard."""
+
+    def __init__(self, workdir: str | pathlib.Path | None, tensorboard: bool = True):
+        self.path = None
+        self._tb = None
+        if workdir is None or jax.process_index() != 0:
+            return
+        workdir = pathlib.Path(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        self.path = workdir / "metrics.jsonl"
+        if tensorboard:
+            try:
+                from tensorboard.summary import Writer  # optional dependency
+
+                self._tb = Writer(str(workdir / "tensorboard"))
+            except Exception as e:  # noqa: BLE001 - TensorBoard is optional
+                log.info("TensorBoard logging off: %s", e)
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if self.path is None:
+            return
+        record = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for k, v in metrics.items():
+                self._tb.add_scalar(f"train/{k}", float(v), int(step))
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+            self._tb = None
+
+
+def truncate_metrics(workdir, step: int) -> None:
+    """Drop records after ``step`` (a resumed run re-logs the steps after its checkpoint)."""
+    path = pathlib.Path(workdir) / "metrics.jsonl"
+    if path.exists() and jax.process_index() == 0:
+        keep = [r for r in read_metrics(workdir) if r["step"] <= step]
+        path.write_text("".join(json.dumps(r) + "\n" for r in keep))
+
+
+def read_metrics(workdir) -> list[dict]:
+    path = pathlib.Path(workdir) / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+# ----------------------------------------------------------------------------- loop
+
+
+def _check_finite(step: int, metrics: dict[str, float]) -> None:
+    terms = {k: float(metrics[k]) for k in (*LOSS_TERMS, "grad_norm") if k in metrics}
+    if not all(math.isfinite(v) for v in terms.values()):
+        raise NonFiniteError(step, terms)
+
+
+_params_finite = jax.jit(lambda params: all_finite(params))
+
+
+def train_loop(
+    ts: TrainStep,
+    state: TrainState,
+    data: DataSource,
+    cfg: Config,
+    *,
+    workdir: str | pathlib.Path | None = None,
+    checkpointer=None,
+    assets: dict | None = None,
+    data_position: int | None = None,
+    num_steps: int | None = None,
+    progress: bool = True,
+    on_step: Callable[[int, dict], None] | None = None,
+) -> TrainState:
+    """Train from ``state`` until ``cfg.train.steps`` (or ``num_steps`` more steps).
+
+    The stream starts at batch ``data_position`` (default ``state.step``: one batch per
+    update) and the position after each step is saved with the checkpoint. Metrics are
+    fetched one step late so the host does not stall the device; a non-finite loss term
+    or gradient norm raises :class:`NonFiniteError` naming the step (the update index whose
+    loss it is, 0-based) and the terms. Checkpoints are written every ``train.save_every``
+    steps and at the end, only after the step's metrics and the parameters are checked finite.
+    ``on_step(step, metrics)`` is called with each step's host metrics (tests use it).
+    """
+    tc = cfg.train
+    start = int(jax.device_get(state.step))
+    data_start = start if data_position is None else int(data_position)
+    end = tc.steps if num_steps is None else start + num_steps
+    writer = MetricsWriter(workdir)
+    window: list[dict[str, float]] = []
+    pending: list[tuple[int, dict]] = []  # (step index of the loss, device metrics)
+    t_window = time.perf_counter()
+
+    bar = None
+    if progress and jax.process_index() == 0:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=end, initial=start, desc=f"train {cfg.name}", unit="step", dynamic_ncols=True)
+
+    def flush(keep_last: bool):
+        nonlocal t_window
+        while len(pending) > (1 if keep_last else 0):
+            idx, m = pending.pop(0)
+            host = {k: float(v) for k, v in jax.device_get(m).items()}
+            _check_finite(idx, host)
+            if on_step is not None:
+                on_step(idx, host)
+            window.append(host)
+            done = idx + 1
+            if done % tc.log_every == 0 or done == end:
+                now = time.perf_counter()
+                mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
+                mean["steps_per_sec"] = len(window) / max(now - t_window, 1e-9)
+                writer.write(done, mean)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{mean['loss']:.4f}", gnorm=f"{mean['grad_norm']:.3g}")
+                window.clear()
+                t_window = now
+
+    try:
+        it = data.iterate(data_start)
+        for i in range(start, end):
+            batch = ts.shard(next(it))
+            state, metrics = ts.step(state, batch)
+            pending.append((i, metrics))
+            done = i + 1
+            must_sync = done % tc.log_every == 0 or done == end or (
+                checkpointer is not None and checkpointer.should_save(done, end))
+            flush(keep_last=not must_sync)
+            if bar is not None:
+                bar.update(1)
+            if checkpointer is not None and checkpointer.should_save(done, end):
+                if not bool(_params_finite(state.params)):
+                    raise NonFiniteError(i, {"params": float("nan")})
+                checkpointer.save(done, state, data_position=data_start + done - start, assets=assets)
+        flush(keep_last=False)
+    finally:
+        if bar is not None:
+            bar.close()
+        writer.close()
+        if checkpointer is not None:
+            checkpointer.wait()
+    return state

@@ -1,0 +1,258 @@
+"""Train MotionWeave.
+
+    python train.py --config configs/tiny.py --workdir runs/tiny --overwrite
+    python train.py --config configs/full.py:aimg_hrc train.steps=20000 --workdir runs/full \
+        --init-from /path/to/InternVL3-2B
+    python train.py --config configs/full.py --workdir runs/full --resume
+
+Positional ``key=value`` arguments override the config (``model.remat=dots``,
+``train.mesh_fsdp=8``); an unknown key is an error. An existing run directory is
+refused unless ``--resume`` (continue from its latest complete checkpoint, with the same
+data order) or ``--overwrite`` (delete it and start over) is given. When the dataset at
+``data.path`` is absent it is generated first (``python -m mw_jax.datagen``), unless
+``--no-datagen``. ``--fake-data`` trains on ``policy.fake_batch`` (tests, benchmarks).
+See docs/TRAINING.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import logging
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+log = logging.getLogger("train")
+
+RUN_DIR_MARKERS = ("config.json", "checkpoints", "metrics.jsonl")
+
+
+class UsageError(SystemExit):
+    """Exit with status 2 and a one-line message (argparse style)."""
+
+    def __init__(self, message: str):
+        print(f"train.py: error: {message}", file=sys.stderr)
+        super().__init__(2)
+        self.message = message
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, help="configs/<name>.py[:variant]")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    p.add_argument("--workdir", required=True, help="run directory, e.g. runs/<name>")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the run in --workdir")
+    g.add_argument("--overwrite", action="store_true", help="delete --workdir and start over")
+    p.add_argument("--init-from", metavar="HF_DIR", help="initialise the VLM from an InternVL checkpoint")
+    p.add_argument("--fake-data", action="store_true", help="train on policy.fake_batch (no dataset)")
+    p.add_argument("--no-datagen", action="store_true", help="fail instead of generating a missing dataset")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p.parse_args(argv)
+
+
+# ----------------------------------------------------------------------------- run directory
+
+
+def prepare_workdir(workdir: pathlib.Path, resume: bool, overwrite: bool) -> None:
+    exists = workdir.exists() and any(workdir.iterdir())
+    if not exists or resume:
+        return
+    if not overwrite:
+        raise UsageError(
+            f"run directory {workdir} already exists: pass --resume to continue it or "
+            "--overwrite to delete it and start over"
+        )
+    if not any((workdir / m).exists() for m in RUN_DIR_MARKERS):
+        raise UsageError(f"{workdir} is not empty and does not look like a run directory "
+                         f"(none of {', '.join(RUN_DIR_MARKERS)}); refusing to --overwrite it")
+    shutil.rmtree(workdir)
+
+
+def check_resume_config(workdir: pathlib.Path, cfg_dict: dict) -> None:
+    path = workdir / "config.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+    diffs = []
+
+    def walk(a, b, pre):
+        for k in sorted(set(a) | set(b)):
+            va, vb = a.get(k), b.get(k)
+            if isinstance(va, dict) and isinstance(vb, dict):
+                walk(va, vb, f"{pre}{k}.")
+            elif va != vb:
+                diffs.append(f"{pre}{k}: {va!r} -> {vb!r}")
+
+    walk(old, cfg_dict, "")
+    structural = [d for d in diffs if d.startswith(("model.", "data.", "loss."))]
+    if structural:
+        raise UsageError("--resume with a different model/data/loss config than the run's "
+                         f"config.json: {'; '.join(structural)}")
+    if diffs:
+        log.warning("resuming with changed settings: %s", "; ".join(diffs))
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def dataset_present(path: pathlib.Path) -> bool:
+    return path.exists() and any(path.iterdir())
+
+
+def generate_dataset(config_spec: str, overrides: list[str], path: pathlib.Path) -> None:
+    cmd = [sys.executable, "-m", "mw_jax.datagen", "--config", config_spec, *overrides]
+    print(f"dataset {path} not found: generating it with {' '.join(cmd[1:])}", file=sys.stderr)
+    t = time.perf_counter()
+    r = subprocess.run(cmd, cwd=REPO_ROOT)
+    if r.returncode != 0:
+        raise SystemExit(f"train.py: error: dataset generation failed (exit {r.returncode})")
+    if not dataset_present(path):
+        raise SystemExit(f"train.py: error: dataset generation finished but {path} is still empty")
+    print(f"dataset generated in {time.perf_counter() - t:.0f} s", file=sys.stderr)
+
+
+def make_data_source(cfg, policy, data_path: pathlib.Path, shard_index: int, shard_count: int):
+    """(DataSource, assets dict) for the MetaWorld dataset at ``data_path``."""
+    from mw_jax import dataset as ds_lib
+    from mw_jax import training
+
+    dataset = ds_lib.MetaWorldDataset(str(data_path))
+    prompt_fn = None
+    try:
+        from mw_jax.prompt import PromptBuilder
+
+        prompt_fn = PromptBuilder(cfg).encode
+    except ImportError:
+        pass
+    params = inspect.signature(ds_lib.make_loader).parameters
+    start_kw = next((k for k in ("start_step", "start", "skip") if k in params), None)
+
+    def make_iterator(start):
+        kwargs = dict(batch_size=cfg.train.batch_size // shard_count, seed=cfg.train.seed,
+                      prompt_fn=prompt_fn, shard_index=shard_index, shard_count=shard_count)
+        kwargs = {k: v for k, v in kwargs.items() if k in params}
+        if start_kw is not None and start is not None:
+            kwargs[start_kw] = start
+        return iter(ds_lib.make_loader(dataset, cfg, **kwargs))
+
+    assets = {}
+    for name in ("norm_stats", "stats"):
+        if hasattr(dataset, name):
+            v = getattr(dataset, name)
+            assets["norm_stats"] = v() if callable(v) else v
+            break
+    for name in ("manifest",):
+        if hasattr(dataset, name):
+            v = getattr(dataset, name)
+            assets["dataset"] = v() if callable(v) else v
+    assets.setdefault("dataset", {"path": str(data_path)})
+    return training.LoaderData(make_iterator, supports_start=start_kw is not None), assets
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    for name in ("train", "mw_jax"):
+        logging.getLogger(name).setLevel(logging.INFO)
+    args = parse_args(argv)
+
+    from mw_jax.config import ConfigError, load_config, to_dict
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except ConfigError as e:
+        raise UsageError(str(e)) from None
+    workdir = pathlib.Path(args.workdir)
+    prepare_workdir(workdir, args.resume, args.overwrite)
+    if args.resume:
+        check_resume_config(workdir, to_dict(cfg))
+
+    data_path = pathlib.Path(cfg.data.path)
+    if not data_path.is_absolute():
+        data_path = REPO_ROOT / data_path
+    if not args.fake_data and not dataset_present(data_path):
+        if args.no_datagen:
+            raise UsageError(f"dataset not found at {data_path}: generate it with "
+                             f"`python -m mw_jax.datagen --config {args.config}` (or drop --no-datagen)")
+        generate_dataset(args.config, list(args.overrides), data_path)
+
+    from mw_jax import sharding as shd
+
+    shd.maybe_initialize_distributed()
+
+    import jax
+
+    from mw_jax import checkpoint, training
+    from mw_jax.policy import MotionWeavePolicy
+
+    if args.init_from:
+        from mw_jax import weights
+
+        cfg, vlm_params = weights.load_internvl(args.init_from, base=cfg)
+    policy = MotionWeavePolicy(cfg)
+    mesh = shd.mesh_from_config(cfg.train)
+    shard_index, shard_count = shd.host_data_shard()
+    log.info("mesh %s on %d devices (%s); host data shard %d/%d", dict(mesh.shape), mesh.size,
+             jax.devices()[0].device_kind, shard_index, shard_count)
+
+    if args.fake_data:
+        data = training.FakeData(policy, cfg.train.batch_size, cfg.train.seed, shard_index, shard_count)
+        assets = {"dataset": {"fake": True}}
+    else:
+        data, assets = make_data_source(cfg, policy, data_path, shard_index, shard_count)
+    assets = {"config": to_dict(cfg), **assets}
+
+    ts = training.make_train_step(policy, cfg, mesh)
+    ckpt = checkpoint.Checkpointer(workdir, save_every=cfg.train.save_every,
+                                   keep=cfg.train.keep_checkpoints)
+    latest = ckpt.latest_step() if args.resume else None
+    if latest is not None:
+        state, data_position = ckpt.restore(ts.abstract_state(), latest)
+        log.info("resumed from %s at step %d (data position %d)", ckpt.directory, latest, data_position)
+        training.truncate_metrics(workdir, latest)
+    else:
+        if args.resume:
+            log.info("--resume: no complete checkpoint in %s; starting from scratch", ckpt.directory)
+        rng = jax.random.PRNGKey(cfg.train.seed)
+        state = ts.init(rng)
+        if args.init_from:
+            params = weights.merge_into_policy(jax.device_get(state.params), vlm_params)
+            state = ts.init_from_params(params, state.rng)
+            del params, vlm_params
+        data_position = 0
+    workdir.mkdir(parents=True, exist_ok=True)
+    if jax.process_index() == 0:
+        (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+
+    try:
+        state = training.train_loop(ts, state, data, cfg, workdir=workdir, checkpointer=ckpt,
+                                    assets=assets, data_position=data_position,
+                                    progress=not args.no_progress)
+    except training.NonFiniteError as e:
+        ckpt.close()
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 1
+    steps = ckpt.all_steps()
+    ckpt.close()
+    records = training.read_metrics(workdir)
+    if records:
+        first, last = records[0], records[-1]
+        print(f"done: step {last['step']}, loss {first['loss']:.4f} (step {first['step']}) -> "
+              f"{last['loss']:.4f}; checkpoints in {ckpt.directory} (steps {steps})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
