@@ -130,14 +130,19 @@ class Qwen2Decoder(nn.Module):
         b, l, _ = inputs_embeds.shape
         attention_mask = attention_mask.astype(bool)
         causal = jnp.tril(jnp.ones((l, l), dtype=bool))
-        mask = causal[None, None] & attention_mask[:, None, None, :]  # (B, 1, L, L)
+        # Keys: valid positions only. A padded query also sees itself, so no row is fully
+        # masked (a fully masked row can give NaN in fused kernels); valid rows are unchanged.
+        keys = attention_mask[:, None, :] | jnp.eye(l, dtype=bool)[None]
+        mask = (causal[None] & keys)[:, None]  # (B, 1, L, L)
         cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
         x = inputs_embeds.astype(self.dtype)
         for layer in self.layers:
             x = layer(x, mask, cos, sin)
         x = self.norm(x)
-        if self.is_initializing() and self.cfg.with_lm_head and not self.cfg.tie_word_embeddings:
-            self.lm_head(x[:, :1])  # create lm_head params when initialised through __call__
+        if self.is_initializing():  # create every param when initialised through __call__ alone
+            self.embed_tokens(jnp.zeros((1, 1), jnp.int32))
+            if self.cfg.with_lm_head and not self.cfg.tie_word_embeddings:
+                self.lm_head(x[:, :1])
         return x
 
     def logits(self, h):

@@ -31,11 +31,14 @@ every name/shape is checked before any data is read, then each tensor is read wi
 ``np.fromfile`` (bf16 through ml_dtypes), cast and transposed into its final array. Peak
 memory is the converted params plus one tensor.
 
-The converted params are cached with orbax under ``cache_dir`` (default
-``<path>/.mw_jax_cache`` if writable, else ``~/.cache/mw_jax``), keyed by a fingerprint of
-the source files (names, sizes, mtimes), config.json's contents and the dtype. The cache is
-written into a temporary directory and renamed into place, so a crash never leaves a half
-cache, and nothing is written when conversion fails.
+The converted params are cached under ``cache_dir`` (default ``<path>/.mw_jax_cache`` if
+writable, else ``~/.cache/mw_jax``), keyed by a fingerprint of the source files (names,
+sizes, mtimes), config.json's contents and the dtype. The default cache format is one flat
+safetensors file in the Flax layout (streamed out, read back with np.fromfile: no
+conversion, no extra copy); ``cache_format="orbax"`` uses an orbax PyTreeCheckpointer
+instead (measured slower and ~2x heavier in memory on a 2B model, see docs/WEIGHTS.md).
+Entries are written into a temporary directory and renamed into place, so a crash never
+leaves a half cache, and nothing is written when conversion fails.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ import pathlib
 import re
 import shutil
 import tempfile
+import warnings
 from typing import Any, Callable, Iterable
 
 import jax.numpy as jnp
@@ -158,7 +162,7 @@ def write_safetensors(path, items: list[tuple[str, tuple, np.dtype]], get: Calla
             a = np.ascontiguousarray(np.asarray(get(name)).astype(dt, copy=False))
             if tuple(a.shape) != tuple(shape):
                 raise ValueError(f"write_safetensors: {name} has shape {a.shape}, expected {tuple(shape)}")
-            f.write(a.tobytes(order="C"))
+            f.write(a.reshape(-1).view(np.uint8).data)
             del a
 
 
@@ -580,7 +584,22 @@ def _default_cache_dir(path: pathlib.Path) -> pathlib.Path:
 # ----------------------------------------------------------------------------- cache (orbax)
 
 
+def _flatten_params(tree, prefix=()):
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            yield from _flatten_params(v, prefix + (k,))
+        else:
+            yield prefix + (k,), v
+
+
 def _cache_restore(entry: pathlib.Path):
+    """Read a cache entry (either format) -> params of numpy arrays."""
+    if (entry / "params.safetensors").exists():
+        st = SafetensorsFile(entry / "params.safetensors")
+        params: dict = {}
+        for name in st.tensors:
+            _set_path(params, tuple(name.split("/")), st.read(name))
+        return params
     import orbax.checkpoint as ocp
 
     ckpt = ocp.PyTreeCheckpointer()
@@ -602,14 +621,21 @@ def _map_tree(fn, t):
     return fn(t)
 
 
-def _cache_save(cache_dir: pathlib.Path, key: str, params: dict, meta: dict):
-    import orbax.checkpoint as ocp
-
+def _cache_save(cache_dir: pathlib.Path, key: str, params: dict, meta: dict, fmt: str = "safetensors"):
     cache_dir.mkdir(parents=True, exist_ok=True)
     final = cache_dir / key
     tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{key}.tmp-", dir=cache_dir))
     try:
-        ocp.PyTreeCheckpointer().save(tmp / "params", params)
+        if fmt == "orbax":
+            import orbax.checkpoint as ocp
+
+            ocp.PyTreeCheckpointer().save(tmp / "params", params)
+        elif fmt == "safetensors":
+            flat = {"/".join(p): v for p, v in _flatten_params(params)}
+            write_safetensors(tmp / "params.safetensors",
+                              [(k, v.shape, v.dtype) for k, v in flat.items()], flat.__getitem__)
+        else:
+            raise ValueError(f"cache_format must be 'safetensors' or 'orbax', got {fmt!r}")
         (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
         (tmp / "COMPLETE").write_text("")
         try:
@@ -635,7 +661,8 @@ def _cache_save(cache_dir: pathlib.Path, key: str, params: dict, meta: dict):
 
 
 def load_internvl(path, cfg_overrides=None, dtype=jnp.float32, allow_pickle: bool = False,
-                  cache_dir=None, *, base: Config | None = None, use_cache: bool = True):
+                  cache_dir=None, *, base: Config | None = None, use_cache: bool = True,
+                  cache_format: str = "safetensors"):
     """Load an InternVL checkpoint directory into mw_jax params.
 
     Args:
@@ -648,6 +675,8 @@ def load_internvl(path, cfg_overrides=None, dtype=jnp.float32, allow_pickle: boo
       base: Config whose non-checkpoint fields (heads, data, train, dtype, ...) are kept;
         its model.decoder.with_lm_head=False drops an untied lm_head. Default Config().
       use_cache: False skips reading and writing the cache.
+      cache_format: "safetensors" (default: one flat file in the Flax layout, streamed out
+        and read back with np.fromfile) or "orbax" (PyTreeCheckpointer). Either is read.
 
     Returns:
       (cfg, params): cfg a mw_jax Config whose model.vision/projector/decoder and
@@ -692,7 +721,9 @@ def load_internvl(path, cfg_overrides=None, dtype=jnp.float32, allow_pickle: boo
                 _check_tree(params, expected_param_shapes(cfg.model))
                 STATS["cache_hits"] += 1
                 return cfg, params
-            except Exception:  # unreadable cache: convert again
+            except Exception as e:  # unreadable cache: convert again
+                warnings.warn(f"mw_jax cache entry {entry} is unreadable ({type(e).__name__}: {e}); "
+                              "converting again")
                 shutil.rmtree(entry, ignore_errors=True)
 
     params, new_model_cfg = convert_files(files, model_cfg, dtype, allow_pickle=allow_pickle)
@@ -702,7 +733,7 @@ def load_internvl(path, cfg_overrides=None, dtype=jnp.float32, allow_pickle: boo
     if use_cache:
         _cache_save(cdir, key, params, {"source": str(path.resolve()), "dtype": dtype.name,
                                         "tie_word_embeddings": bool(tied),
-                                        "files": [os.path.basename(f) for f in files]})
+                                        "files": [os.path.basename(f) for f in files]}, cache_format)
     return cfg, params
 
 

@@ -87,18 +87,36 @@ def test_cache_hit_and_invalidation(ckpt, tmp_path):
     assert pb["decoder"]["norm"]["scale"].dtype == jnp.bfloat16
 
 
-def test_crash_during_cache_write_leaves_nothing(ckpt, tmp_path, monkeypatch):
+@pytest.mark.parametrize("fmt", ["safetensors", "orbax"])
+def test_crash_during_cache_write_leaves_nothing(ckpt, tmp_path, monkeypatch, fmt):
     import orbax.checkpoint as ocp
 
     cache = tmp_path / "cache"
+    real_write = W.write_safetensors
+
+    def half_write(path, items, get, metadata=None):  # write part of the file, then "crash"
+        real_write(path, items[:3], get, metadata)
+        raise KeyboardInterrupt("simulated crash")
 
     def boom(self, *a, **k):
         raise KeyboardInterrupt("simulated crash")
 
+    monkeypatch.setattr(W, "write_safetensors", half_write)
     monkeypatch.setattr(ocp.PyTreeCheckpointer, "save", boom)
     with pytest.raises(KeyboardInterrupt):
-        load_internvl(ckpt, cache_dir=cache)
+        load_internvl(ckpt, cache_dir=cache, cache_format=fmt)
     assert _cache_empty(cache)
+
+
+def test_orbax_cache_format(ckpt, tmp_path):
+    cache = tmp_path / "cache"
+    _, p1 = load_internvl(ckpt, cache_dir=cache, cache_format="orbax")
+    (entry,) = list(cache.iterdir())
+    assert (entry / "params").is_dir() and not (entry / "params.safetensors").exists()
+    hits = W.STATS["cache_hits"]
+    _, p2 = load_internvl(ckpt, cache_dir=cache)
+    assert W.STATS["cache_hits"] == hits + 1
+    jax.tree.map(np.testing.assert_array_equal, p1, p2)
 
 
 def _expect_error(src, cache, *fragments, **kw):
