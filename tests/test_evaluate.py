@@ -1,0 +1,149 @@
+"""evaluation.py / evaluate.py: protocol run on a tiny export, results schema, table, video, seeds."""
+
+import json
+import os
+import pathlib
+import types
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax
+import numpy as np
+import pytest
+
+import evaluate as evaluate_cli
+from mw_jax import checkpoint, envs, evaluation, export, seeds
+from mw_jax.config import load_config, to_dict
+from mw_jax.policy import MotionWeavePolicy
+
+TABLE_HEADER = "| Method | Pick Place | Disassemble | Stick Pull | Assembly | Shelf Place | Hand Insert | Avg. |"
+EPISODE_KEYS = {"task", "episode", "seed", "success", "first_success_step", "steps"}
+
+
+def _random_params(cfg, seed=0):
+    abstract = jax.eval_shape(MotionWeavePolicy(cfg).init, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, x):
+        noise = rng.standard_normal(x.shape).astype(np.float32)
+        name = str(getattr(path[-1], "key", path[-1]))
+        if name == "scale":
+            return 1.0 + 0.02 * noise
+        if name == "kernel" and len(x.shape) >= 2:
+            return noise / np.sqrt(int(np.prod(x.shape[:-1])))
+        return 0.02 * noise
+
+    return jax.tree_util.tree_map_with_path(fill, abstract)
+
+
+@pytest.fixture(scope="module")
+def tiny_export(tmp_path_factory):
+    cfg = load_config("tiny")
+    root = tmp_path_factory.mktemp("evaluate")
+    ck = checkpoint.Checkpointer(root / "run", save_every=1, keep=1, async_save=False)
+    state = types.SimpleNamespace(step=np.int32(1), params=_random_params(cfg), opt_state={},
+                                  rng=np.zeros(2, np.uint32))
+    ck.save(1, state, data_position=1, assets={
+        "config": to_dict(cfg),
+        "norm_stats": {"proprio": {"mean": [0.0, 0.6, 0.15, 0.5], "std": [0.1, 0.1, 0.05, 0.3]}},
+        "dataset": {"camera": "corner4", "image_size": 56, "tasks": ["pick-place", "hand-insert"]}})
+    ck.close()
+    return export.export_checkpoint(root / "run", root / "exp")
+
+
+def test_train_and_eval_seeds_disjoint():
+    all_eval, all_train = set(), set()
+    for task in envs.TASKS:
+        ev = seeds.eval_seeds(task, 25)
+        assert len(set(ev)) == 25 and ev == seeds.eval_seeds(task, 25)  # fixed
+        tr = set(seeds.train_seed_list(task, 5000))
+        assert not set(ev) & tr, task
+        assert not set(ev) & all_eval and not tr & all_train  # tasks do not share seeds either
+        all_eval |= set(ev)
+        all_train |= tr
+    assert not all_eval & all_train
+    seeds.assert_disjoint(envs.TASKS, n_eval=25, n_train=5000)
+
+
+def test_evaluate_cli_results_table_video(tiny_export, tmp_path, capsys):
+    out = tmp_path / "eval"
+    rc = evaluate_cli.main(["--checkpoint", str(tiny_export), "--tasks", "pick-place", "--episodes", "2",
+                            "--max-steps", "6", "--video", "1", "--workers", "1", "--out", str(out),
+                            "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert TABLE_HEADER in printed
+
+    res = json.loads((out / "results.json").read_text())
+    assert res["schema_version"] == evaluation.RESULTS_SCHEMA_VERSION
+    assert {"checkpoint", "protocol", "episodes", "summary", "source", "videos", "timing"} <= set(res)
+    p = res["protocol"]
+    assert (p["episodes"], p["max_steps"], p["execute_steps"], p["action_horizon"]) == (2, 6, 2, 4)
+    assert (p["camera"], p["image_size"], p["rotate_180"], p["paper_protocol"]) == ("corner4", 56, True, False)
+    eps = res["episodes"]
+    assert len(eps) == 2 and all(set(e) >= EPISODE_KEYS for e in eps)
+    assert [e["seed"] for e in eps] == seeds.eval_seeds("pick-place", 2)
+    for e in eps:
+        assert e["task"] == "pick-place" and isinstance(e["success"], bool)
+        assert 1 <= e["steps"] <= 6 and (e["success"] or e["steps"] == 6)
+        assert (e["first_success_step"] is None) == (not e["success"])
+    s = res["summary"]
+    assert s["per_task"]["pick-place"]["episodes"] == 2 and s["num_tasks"] == 1 and not s["all_six_tasks"]
+    assert s["average"] == pytest.approx(s["per_task"]["pick-place"]["success_rate"])
+    assert res["source"]["step"] == 1
+
+    md = (out / "results.md").read_text()
+    rows = [ln for ln in md.splitlines() if ln.startswith("|")]
+    assert rows[0] == TABLE_HEADER and len(rows) == 3
+    cells = [c.strip() for c in rows[2].strip("|").split("|")]
+    assert len(cells) == 8 and cells[2:7] == ["-"] * 5
+    assert float(cells[1]) == pytest.approx(s["per_task"]["pick-place"]["success_rate"])
+
+    assert len(res["videos"]) == 1
+    from PIL import Image
+
+    vid = pathlib.Path(res["videos"][0])
+    assert vid.exists() and vid.suffix == ".gif" and vid.name.startswith("pick-place_ep00_seed")
+    with Image.open(vid) as im:
+        # 3 decisions (6 steps / 2) + the final frame; obs + 4 horizon panels of 224 px
+        assert im.n_frames == 4
+        assert im.size[0] == 5 * 224 and im.size[1] > 224
+
+
+def test_unknown_task_is_one_error(tiny_export, tmp_path, capsys):
+    rc = evaluate_cli.main(["--checkpoint", str(tiny_export), "--tasks", "reach", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "unknown task 'reach'" in capsys.readouterr().err
+    rc = evaluate_cli.main(["--checkpoint", str(tmp_path / "missing"), "--out", str(tmp_path)])
+    assert rc == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_summary_and_table_all_tasks():
+    recs = []
+    for k, task in enumerate(envs.TASKS):
+        for i in range(4):
+            ok = i < k % 5  # 0, 1, 2, 3, 4(->all 4), 0 successes
+            recs.append({"task": task, "episode": i, "seed": i, "success": ok,
+                         "first_success_step": 10 if ok else None, "steps": 10 if ok else 175})
+    s = evaluation.summarize(recs, envs.TASKS)
+    rates = [0.0, 25.0, 50.0, 75.0, 100.0, 0.0]
+    assert [s["per_task"][t]["success_rate"] for t in envs.TASKS] == rates
+    assert s["average"] == pytest.approx(np.mean(rates)) and s["all_six_tasks"]
+    table = evaluation.markdown_table(s, "ours")
+    assert table.splitlines()[0] == TABLE_HEADER
+    assert table.splitlines()[2] == "| ours | 0.0 | 25.0 | 50.0 | 75.0 | 100.0 | 0.0 | 41.7 |"
+
+
+def test_attention_overlay_is_row_major_and_baseline_plain():
+    img = np.full((56, 56, 3), 128, np.uint8)
+    alpha = np.zeros(16, np.float32)
+    alpha[1] = 1.0  # row 0, column 1 of the 4x4 grid
+    over = evaluation.attention_overlay(img, alpha, grid=4, size=56).astype(int)
+    diff = np.abs(over - 128).sum(-1)
+    y, x = np.unravel_index(diff.argmax(), diff.shape)
+    assert y < 14 and 14 <= x < 28
+    assert diff[50, 50] == 0  # far cells untouched
+    plain = evaluation.video_frame(img, None, grid=4)
+    heat = evaluation.video_frame(img, np.stack([alpha] * 4), grid=4)
+    assert plain.shape[1] == 224 and heat.shape[1] == 5 * 224 and plain.shape[0] == heat.shape[0]
