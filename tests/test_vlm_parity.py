@@ -227,3 +227,17 @@ def test_parity_with_transformers(tmp_path, qk_norm, tie):
         idx = np.nonzero(tok[i] == 4)[0]
         assert np.abs(np.asarray(out["V"][i]) - ref_h[i, idx]).max() <= 1e-5
     np.testing.assert_allclose(np.asarray(out["V_proj"]), ref_proj, atol=1e-5)
+
+
+def test_decoder_init_through_call_creates_all_params():
+    from mw_jax.decoder import Qwen2Decoder
+
+    d = load_config("tiny").model.decoder
+    for tie, head in ((True, False), (False, True)):
+        import dataclasses
+
+        dec = Qwen2Decoder(dataclasses.replace(d, tie_word_embeddings=tie, with_lm_head=head))
+        shapes = jax.eval_shape(dec.init, jax.random.PRNGKey(0), jnp.zeros((1, 3, d.hidden_size)),
+                                jnp.ones((1, 3), bool), jnp.arange(3)[None])["params"]
+        assert shapes["embed_tokens"]["embedding"].shape == (d.vocab_size, d.hidden_size)
+        assert ("lm_head" in shapes) == (not tie)
