@@ -316,7 +316,10 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
 
         cfg_dict = to_dict(cfg)
         tok = cfg.data.tokenizer
-        if tok != "offline" and pathlib.Path(tok).is_dir():
+        if tok != "offline":
+            if not pathlib.Path(tok).is_dir():
+                raise ExportError(f"data.tokenizer {tok!r} is not a directory here; the export copies the "
+                                  "tokenizer to be self-contained (run from the training checkout)")
             shutil.copytree(tok, tmp / "tokenizer")
             manifest["tokenizer"] = "tokenizer"
         _write_json(tmp / "config.json", cfg_dict)

@@ -147,3 +147,22 @@ def test_attention_overlay_is_row_major_and_baseline_plain():
     plain = evaluation.video_frame(img, None, grid=4)
     heat = evaluation.video_frame(img, np.stack([alpha] * 4), grid=4)
     assert plain.shape[1] == 224 and heat.shape[1] == 5 * 224 and plain.shape[0] == heat.shape[0]
+
+
+def test_baseline_in_process_plain_frames(tmp_path):
+    """Baseline variant (no AIMG): attention is None, frames are the observation alone;
+    workers=0 steps the envs in this process."""
+    cfg = load_config("tiny:baseline")
+    params = _random_params(cfg, seed=1)
+    norm = export.parse_norm_stats(None, cfg.model.proprio_dim)
+    pol = export.LoadedPolicy(cfg, params, norm, export.make_manifest(cfg, None), {"step": 0},
+                              source=tmp_path / "baseline")
+    assert not pol.has_attention and norm["identity"]
+    res = evaluation.evaluate(pol, tasks=["hand-insert"], episodes=1, max_steps=3, execute_steps=1,
+                              workers=0, video=1, out_dir=tmp_path / "out", progress=False, print_table=False)
+    (e,) = res["episodes"]
+    assert e["seed"] == seeds.eval_seeds("hand-insert", 1)[0] and 1 <= e["steps"] <= 3
+    from PIL import Image
+
+    with Image.open(res["videos"][0]) as im:
+        assert im.size[0] == 224 and im.n_frames == e["steps"] + 1
