@@ -918,7 +918,9 @@ def merge_into_policy(policy_params, vlm_params):
     policy_params: {"params": {"vlm": {...}, ...}} or {"vlm": {...}, ...}. vlm_params: the
     load_internvl params (or any tree with those three subtrees). action_queries and all
     non-VLM params are kept. Every leaf must match the policy's shape (error lists the
-    differences); converted leaves are cast to the policy leaf's dtype. Returns a new tree.
+    differences); a converted ``decoder/lm_head`` the policy does not have is dropped.
+    Converted leaves become numpy arrays of the policy leaf's dtype (host memory; place or
+    shard them yourself). Returns a new tree.
     """
     wrapped = "params" in policy_params and isinstance(policy_params["params"], dict) and \
         "vlm" in policy_params["params"]
@@ -940,14 +942,15 @@ def merge_into_policy(policy_params, vlm_params):
                 if k not in new:
                     errs.append(f"{pre}/{k}: missing from the converted params")
                 elif k not in old:
-                    errs.append(f"{pre}/{k}: not in the policy")
+                    if f"{pre}/{k}" != "vlm/decoder/lm_head":  # the policy drops the unused head
+                        errs.append(f"{pre}/{k}: not in the policy")
                 else:
                     out[k] = merge(old[k], new[k], f"{pre}/{k}")
             return out
         if tuple(np.shape(old)) != tuple(np.shape(new)):
             errs.append(f"{pre}: policy {tuple(np.shape(old))} vs converted {tuple(np.shape(new))}")
             return old
-        return jnp.asarray(new, dtype=old.dtype)
+        return np.asarray(new, dtype=old.dtype)
 
     for part in ("vision", "projector", "decoder"):
         if part not in src:

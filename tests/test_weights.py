@@ -273,6 +273,11 @@ def test_expected_shapes_match_init_and_merge_into_policy():
         jax.tree.map(np.testing.assert_array_equal, merged["params"]["vlm"][k], variables["params"][k])
     np.testing.assert_array_equal(merged["params"]["vlm"]["action_queries"], 0)  # kept
     assert merged["params"]["dit"]["w"].shape == (3,)
+    # a policy without the (unused) lm_head accepts converted params that have one
+    no_head = {"params": dict(policy["params"], vlm=dict(policy["params"]["vlm"], decoder={
+        k: v for k, v in policy["params"]["vlm"]["decoder"].items() if k != "lm_head"}))}
+    merged2 = merge_into_policy(no_head, variables)
+    assert "lm_head" not in merged2["params"]["vlm"]["decoder"]
     bad = jax.tree.map(lambda x: x, variables["params"])
     bad["decoder"] = dict(bad["decoder"], norm={"scale": jnp.ones(7)})
     with pytest.raises(WeightLoadError, match="vlm/decoder/norm/scale: policy"):
