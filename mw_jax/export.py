@@ -160,8 +160,9 @@ def parse_norm_stats(norm_stats: dict | None, proprio_dim: int) -> dict:
 
     Accepted layouts: ``{"proprio": {"mean", "std"}}`` (also under "state"),
     ``{"proprio_mean", "proprio_std"}``, or a bare ``{"mean", "std"}``; optional action
-    stats under "actions"/"action" or "action_mean"/"action_std". No stats at all (a run
-    trained on fake data) -> identity, with a warning.
+    stats under "actions"/"action" or "action_mean"/"action_std". Stats with more dims than
+    ``proprio_dim`` (mw_jax.datagen saves 8: current + previous frame) are cut to the first
+    ``proprio_dim``. No stats at all (a run trained on fake data) -> identity, with a warning.
     """
     ns = norm_stats or {}
     prop = None
@@ -176,6 +177,10 @@ def parse_norm_stats(norm_stats: dict | None, proprio_dim: int) -> dict:
         log.warning("no proprio norm stats in the checkpoint: using mean 0, std 1")
         prop = np.zeros(proprio_dim, np.float32), np.ones(proprio_dim, np.float32)
     mean, std = (np.ravel(a) for a in prop)
+    if mean.shape == std.shape and mean.shape[0] > proprio_dim:
+        # datagen stores stats of the 8-dim proprio (current frame first, then the previous
+        # frame's); a model without use_prev_proprio reads the first proprio_dim of them
+        mean, std = mean[:proprio_dim], std[:proprio_dim]
     if mean.shape != (proprio_dim,) or std.shape != (proprio_dim,):
         raise ExportError(f"proprio norm stats have shapes mean {list(mean.shape)} / std {list(std.shape)}, "
                           f"but model.proprio_dim is {proprio_dim}")

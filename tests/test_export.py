@@ -14,7 +14,9 @@ from mw_jax.config import load_config, to_dict
 from mw_jax.export import ExportError, LoadedPolicy, load_policy
 from mw_jax.policy import MotionWeavePolicy
 
-NORM = {"proprio": {"mean": [0.0, 0.6, 0.15, 0.5], "std": [0.1, 0.1, 0.05, 0.3]}}
+# as mw_jax.datagen writes them: 8 dims (current + previous frame); the tiny model reads 4
+NORM = {"proprio": {"mean": [0.0, 0.6, 0.15, 0.5] * 2, "std": [0.1, 0.1, 0.05, 0.3] * 2,
+                    "dims": ["hand_x", "hand_y", "hand_z", "gripper"] * 2}, "count": 10}
 MANIFEST = {"camera": "corner4", "image_size": 56, "tasks": ["pick-place", "hand-insert"], "episodes": 4}
 
 
@@ -75,7 +77,9 @@ def test_export_layout(tiny):
     man = json.loads((tiny.exp / "manifest.json").read_text())
     assert (man["camera"], man["image_size"], man["tasks"], man["rotate_180"]) == (
         "corner4", 56, ["pick-place", "hand-insert"], True)
-    assert json.loads((tiny.exp / "norm_stats.json").read_text())["proprio"]["std"] == pytest.approx(NORM["proprio"]["std"])
+    norm = json.loads((tiny.exp / "norm_stats.json").read_text())
+    assert norm["proprio"]["std"] == pytest.approx(NORM["proprio"]["std"][:4]) and not norm["identity"]
+    assert norm["raw"] == NORM
     assert json.loads((tiny.exp / "config.json").read_text()) == to_dict(tiny.cfg)
     assert not list(tiny.root.glob(".*partial*"))  # no leftover temp dir
 
