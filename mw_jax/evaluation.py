@@ -247,7 +247,7 @@ def attention_overlay(image: np.ndarray, alpha: np.ndarray, grid: int, size: int
     img = np.asarray(Image.fromarray(image).resize((size, size), Image.NEAREST), np.float32) / 255.0
     a = np.asarray(alpha, np.float32).reshape(grid, grid)
     a = a / max(float(a.max()), 1e-12)
-    up = np.asarray(Image.fromarray(a, mode="F").resize((size, size), Image.BILINEAR), np.float32)
+    up = np.asarray(Image.fromarray(np.ascontiguousarray(a, np.float32)).resize((size, size), Image.BILINEAR), np.float32)
     up = np.clip(up, 0, 1)[..., None]
     out = img * (1 - strength * up) + _heat_colors(up[..., 0]) * (strength * up)
     return (np.clip(out, 0, 1) * 255).round().astype(np.uint8)

@@ -513,7 +513,11 @@ class LoadedPolicy:
         self.action_mean = None if act is None else np.asarray(act["mean"], np.float32)
         self.action_std = None if act is None else np.asarray(act["std"], np.float32)
         self.num_denoise_steps = int(num_denoise_steps or cfg.eval.num_denoise_steps)
-        self.prompt = make_prompt_builder(cfg, tokenizer)
+        try:
+            self.prompt = make_prompt_builder(cfg, tokenizer)
+        except (ValueError, OSError) as e:
+            raise ExportError(f"cannot build the prompt tokenizer of {source or cfg.name} "
+                              f"(data.tokenizer={tokenizer or cfg.data.tokenizer!r}): {e}") from None
         self._prompt_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._rng = jax.random.PRNGKey(seed)
         self._infer = _jitted_infer(cfg, self.num_denoise_steps)
