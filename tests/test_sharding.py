@@ -7,6 +7,8 @@ reduction-order effect stays far below the 1e-5 tolerance while real sharding bu
 gradients, missing all-reduce) would not.
 """
 
+import concurrent.futures
+
 import jax
 import numpy as np
 import pytest
@@ -97,16 +99,26 @@ def test_batch_sharding():
 # ----------------------------------------------------------------------------- one real step
 
 
+MESHES = [(1, 8), (2, 4), (8, 1)]
+
+
 @pytest.fixture(scope="module")
 def setup():
+    """Init once (1 device); compile the 1x1 reference and the three meshes' steps, 2 at a time."""
     cfg = load_config("tiny", ["train.learning_rate=1e-5"])
     policy = MotionWeavePolicy(cfg)
     batch = policy.fake_batch(cfg.train.batch_size, seed=0)
-    mesh1 = shd.make_mesh(1, 1, jax.devices()[:1])
-    ts1 = training.make_train_step(policy, cfg, mesh1, RULES, FAST_CPU_COMPILE)
-    state0 = jax.device_get(ts1.init(jax.random.PRNGKey(0)))  # one init compile for all meshes
-    ref_state, ref_metrics = ts1.step(jax.device_put(state0, ts1.state_shardings), ts1.shard(batch))
-    return dict(cfg=cfg, policy=policy, batch=batch, state0=state0,
+    meshes = {(1, 1): shd.make_mesh(1, 1, jax.devices()[:1])}
+    meshes.update({shape: shd.make_mesh(*shape) for shape in MESHES})
+    steps = {k: training.make_train_step(policy, cfg, m, RULES, FAST_CPU_COMPILE) for k, m in meshes.items()}
+    state0 = jax.device_get(steps[(1, 1)].init(jax.random.PRNGKey(0)))
+    lowered = {k: ts.step.lower(jax.device_put(state0, ts.state_shardings), ts.shard(batch))
+               for k, ts in steps.items()}
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # XLA compiles without the GIL
+        compiled = dict(zip(lowered, pool.map(lambda lo: lo.compile(), lowered.values())))
+    ts1 = steps[(1, 1)]
+    ref_state, ref_metrics = compiled[(1, 1)](jax.device_put(state0, ts1.state_shardings), ts1.shard(batch))
+    return dict(cfg=cfg, policy=policy, batch=batch, state0=state0, steps=steps, compiled=compiled,
                 ref_params=jax.device_get(ref_state.params), ref_metrics=jax.device_get(ref_metrics))
 
 
@@ -123,12 +135,12 @@ def _max_abs_diff(a, b):
                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
-@pytest.mark.parametrize("mesh_data,mesh_fsdp", [(1, 8), (2, 4), (8, 1)])
+@pytest.mark.parametrize("mesh_data,mesh_fsdp", MESHES)
 def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
-    mesh = shd.make_mesh(mesh_data, mesh_fsdp)
-    ts = training.make_train_step(setup["policy"], setup["cfg"], mesh, RULES, FAST_CPU_COMPILE)
+    ts = setup["steps"][(mesh_data, mesh_fsdp)]
+    mesh = ts.mesh
     state = jax.device_put(setup["state0"], ts.state_shardings)
-    new_state, metrics = ts.step(state, ts.shard(setup["batch"]))
+    new_state, metrics = setup["compiled"][(mesh_data, mesh_fsdp)](state, ts.shard(setup["batch"]))
 
     # placement is what the rules say, for params and for Adam's moments
     expected = shd.partition_specs(ts.state_shapes, mesh, RULES)

@@ -1,0 +1,151 @@
+"""Checkpoints and the training loop on one compiled tiny step (mesh 2x4): save/restore
+continues exactly, written-on-8 restores on 1, keep-last-N, metrics/saves of the loop, and
+a non-finite loss stops the loop without saving the bad state."""
+
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+from mw_jax import checkpoint as ck
+from mw_jax import sharding as shd
+from mw_jax import training
+from mw_jax.config import apply_overrides, load_config, to_dict
+from mw_jax.policy import MotionWeavePolicy
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
+RULES = shd.fsdp_rules(min_size=256)
+
+
+def _leaves_equal(a, b, atol=0.0):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=atol)
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = load_config("tiny")
+    policy = MotionWeavePolicy(cfg)
+    mesh = shd.make_mesh(2, 4)
+    ts = training.make_train_step(policy, cfg, mesh, RULES, FAST_CPU_COMPILE)
+    data = training.FakeData(policy, cfg.train.batch_size, seed=0)
+    batches = [ts.shard(b) for b, _ in zip(data.iterate(0), range(4))]
+    state = ts.init(jax.random.PRNGKey(0))
+    states = [jax.device_get(state)]
+    for b in batches:
+        state, _ = ts.step(state, b)
+        states.append(jax.device_get(state))
+    return dict(cfg=cfg, policy=policy, ts=ts, batches=batches, states=states)
+
+
+def test_save_restore_continue_equals_uninterrupted(run, tmp_path):
+    ts, states = run["ts"], run["states"]
+    ckpt = ck.Checkpointer(tmp_path, save_every=2, keep=3)
+    state2 = jax.device_put(states[2], ts.state_shardings)
+    ckpt.save(2, state2, data_position=2, assets={"config": to_dict(run["cfg"]),
+                                                  "norm_stats": {"proprio_mean": np.zeros(4)}})
+    ckpt.wait()
+    del state2
+    assert ckpt.latest_step() == 2
+    restored, pos = ckpt.restore(ts.abstract_state())
+    assert pos == 2 and int(restored.step) == 2
+    _leaves_equal(restored, states[2])  # bitwise
+    jax.tree_util.tree_map(lambda x, s: x.sharding.is_equivalent_to(s, x.ndim) or pytest.fail(str(s)),
+                           restored, ts.state_shardings)
+    for b in run["batches"][2:]:
+        restored, _ = ts.step(restored, b)
+    _leaves_equal(jax.device_get(restored), states[4])  # == 4 uninterrupted steps, bitwise
+    ckpt.close()
+
+    # what evaluation loads: params (on one device) and assets
+    params = ck.load_params(tmp_path)
+    _leaves_equal(params, states[2].params)
+    assert all(len(x.devices()) == 1 for x in jax.tree_util.tree_leaves(params))
+    assets = ck.load_assets(tmp_path, step=2)
+    assert assets["config"]["name"] == "tiny" and assets["norm_stats"]["proprio_mean"] == [0.0] * 4
+    with pytest.raises(FileNotFoundError, match="no checkpoint for step 7"):
+        ck.load_params(tmp_path, step=7)
+
+
+def test_written_on_8_restores_on_1(run, tmp_path):
+    ts, states = run["ts"], run["states"]
+    ckpt = ck.Checkpointer(tmp_path, save_every=1, keep=2)
+    ckpt.save(1, jax.device_put(states[1], ts.state_shardings), data_position=1)
+    ckpt.close()
+    mesh1 = shd.make_mesh(1, 1, jax.devices()[:1])
+    shardings1 = shd.tree_shardings(ts.state_shapes, mesh1, RULES)
+    abstract1 = jax.tree_util.tree_map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+                                       ts.state_shapes, shardings1)
+    restored, pos = ck.Checkpointer(tmp_path, save_every=1, keep=2).restore(abstract1)
+    assert pos == 1
+    assert all(x.sharding.device_set == {jax.devices()[0]} for x in jax.tree_util.tree_leaves(restored))
+    _leaves_equal(jax.device_get(restored), states[1])
+
+
+def test_keeps_last_n_and_skips_existing(run, tmp_path):
+    ts, states = run["ts"], run["states"]
+    ckpt = ck.Checkpointer(tmp_path, save_every=1, keep=2)
+    assert ckpt.should_save(3) and not ck.Checkpointer(tmp_path, save_every=2, keep=2).should_save(3)
+    assert ckpt.should_save(3, end=3)
+    for step in (1, 2, 3):
+        ckpt.save(step, jax.device_put(states[step], ts.state_shardings), data_position=step)
+    ckpt.save(3, jax.device_put(states[3], ts.state_shardings), data_position=3)  # no-op
+    ckpt.close()
+    assert ck.Checkpointer(tmp_path, save_every=1, keep=2).all_steps() == [2, 3]
+    assert ck.latest_step(tmp_path) == 3 and ck.latest_step(tmp_path / "nothing") is None
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+class _Repeat:
+    """DataSource: the same batch every step (the loss must fall); NaN proprio from ``nan_from``."""
+
+    def __init__(self, batch, nan_from=None):
+        self.batch, self.nan_from = batch, nan_from
+
+    def iterate(self, start):
+        i = start
+        while True:
+            b = dict(self.batch)
+            if self.nan_from is not None and i >= self.nan_from:
+                b["proprio"] = np.full_like(b["proprio"], np.nan)
+            yield b
+            i += 1
+
+
+def test_loop_logs_saves_and_loss_falls(run, tmp_path):
+    ts, cfg = run["ts"], run["cfg"]
+    cfg = apply_overrides(cfg, {"train.steps": 12, "train.log_every": 4})
+    ckpt = ck.Checkpointer(tmp_path, save_every=5, keep=5)
+    state = jax.device_put(run["states"][0], ts.state_shardings)
+    batch = run["policy"].fake_batch(cfg.train.batch_size, seed=123)
+    state = training.train_loop(ts, state, _Repeat(batch), cfg, workdir=tmp_path, checkpointer=ckpt,
+                                assets={"config": to_dict(cfg)}, progress=False)
+    assert int(state.step) == 12
+    assert ckpt.all_steps() == [5, 10, 12]  # every save_every and the last step
+    records = training.read_metrics(tmp_path)
+    assert [r["step"] for r in records] == [4, 8, 12]
+    assert {"loss", "act_loss", "motion_loss", "grad_norm", "lr", "steps_per_sec"} <= set(records[0])
+    assert records[-1]["loss"] < 0.8 * records[0]["loss"], records
+    assert (tmp_path / "tensorboard").is_dir()
+    ckpt.close()
+
+
+def test_nonfinite_loss_stops_naming_step_and_term(run, tmp_path):
+    ts, cfg = run["ts"], run["cfg"]
+    cfg = apply_overrides(cfg, {"train.steps": 8, "train.log_every": 100})
+    ckpt = ck.Checkpointer(tmp_path, save_every=1, keep=10)
+    state = jax.device_put(run["states"][0], ts.state_shardings)
+    data = _Repeat(run["policy"].fake_batch(cfg.train.batch_size, seed=1), nan_from=2)
+    with pytest.raises(training.NonFiniteError, match=r"at step 2: .*act_loss=nan") as err:
+        training.train_loop(ts, state, data, cfg, workdir=tmp_path, checkpointer=ckpt, progress=False)
+    assert err.value.step == 2 and not np.isfinite(err.value.terms["act_loss"])
+    assert ckpt.all_steps() == [1, 2]  # the state after the NaN step was never saved
+    params = ck.load_params(tmp_path)
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
+    ckpt.close()
