@@ -438,6 +438,9 @@ def load_policy(path: str | os.PathLike, step: int | None = None, *, num_denoise
                     "config_name": cfg.name, "mw_jax_version": mw_jax_version()}
         tokenizer = None
     else:
+        if (p / "config.json").exists() and not (p / "metadata.json").exists() and not (p / "params").exists():
+            raise ExportError(f"{p} has a config.json but neither checkpoints/ (a run dir: has training "
+                              f"saved a checkpoint yet?) nor params/ and metadata.json (an export)")
         if not is_export_dir(p):
             raise ExportError(f"{p} is neither an export (no {', '.join(REQUIRED_FILES)}) "
                               f"nor a run dir (no checkpoints/)")
@@ -672,7 +675,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--bf16", action="store_true", help="store parameters as bfloat16")
     ap.add_argument("--force", action="store_true", help="replace --out if it exists")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    log.setLevel(logging.INFO)
     try:
         out = export_checkpoint(args.run, args.out, step=args.step,
                                 dtype="bfloat16" if args.bf16 else "float32", force=args.force)

@@ -139,6 +139,10 @@ def test_not_a_checkpoint(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(ExportError, match="neither an export"):
         load_policy(tmp_path / "empty")
+    (tmp_path / "fresh_run").mkdir()
+    (tmp_path / "fresh_run" / "config.json").write_text("{}")
+    with pytest.raises(ExportError, match="neither checkpoints/"):
+        load_policy(tmp_path / "fresh_run")
     with pytest.raises(ExportError, match="no checkpoints"):
         export.export_checkpoint(tmp_path / "empty", tmp_path / "out")
 
