@@ -1,0 +1,55 @@
+#!/usr/bin/env bash
+# Table 2 at small scale: the four variants on identical data, seeds, steps and batch.
+#
+#   bash scripts/ablation.sh [STEPS] [extra key=value overrides...]
+#
+# 1. generates the paper's dataset for configs/small.py if absent (6 tasks x 25 demos x 175 steps);
+# 2. trains baseline, aimg_no_lmotion, aimg, aimg_hrc concurrently on one GPU (each process
+#    gets a quarter of its memory; a small model leaves most of the card idle when alone);
+# 3. evaluates each on the paper's protocol (25 episodes per task on the shared eval seeds,
+#    175-step limit, replan every 2 steps) and prints the tables.
+# Outputs: runs/ablation/<variant>/ (checkpoints, metrics.jsonl, eval/results.json, eval/table.md).
+# VARIANTS="aimg aimg_hrc" limits the variants; EVAL_EPISODES overrides the 25 episodes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+steps=${1:-3000}; shift || true
+variants=${VARIANTS:-"baseline aimg_no_lmotion aimg aimg_hrc"}
+episodes=${EVAL_EPISODES:-25}
+py=${PYTHON:-python3}
+root=runs/ablation
+mkdir -p "$root"
+n=$(echo $variants | wc -w)
+cores=$(nproc)
+
+t0=$(date +%s)
+$py -m mw_jax.datagen --config configs/small.py data.workers=$(( cores > 2 ? cores - 1 : 1 )) "$@"
+t1=$(date +%s)
+echo "datagen: $((t1 - t0)) s"
+
+frac=$(python3 -c "print(round(0.9 / $n, 3))")
+pids=()
+for v in $variants; do
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac $py train.py --config configs/small.py:$v --workdir $root/$v \
+    --overwrite --no-progress --no-datagen train.steps=$steps "$@" > $root/$v.train.log 2>&1 &
+  pids+=($!)
+done
+fail=0
+for p in "${pids[@]}"; do wait $p || fail=1; done
+t2=$(date +%s)
+echo "training ($n variants concurrently, $steps steps each): $((t2 - t1)) s"
+for v in $variants; do tail -n 3 $root/$v.train.log; done
+[ $fail -eq 0 ] || { echo "a training run failed; logs in $root/*.train.log" >&2; exit 1; }
+
+workers=$(( cores / n > 1 ? cores / n : 1 ))
+pids=()
+for v in $variants; do
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac $py evaluate.py --checkpoint $root/$v --episodes $episodes \
+    --workers $workers --video 1 --no-progress --out $root/$v/eval > $root/$v.eval.log 2>&1 &
+  pids+=($!)
+done
+for p in "${pids[@]}"; do wait $p || fail=1; done
+t3=$(date +%s)
+echo "evaluation: $((t3 - t2)) s"
+for v in $variants; do echo "## $v"; cat $root/$v/eval/*.md 2>/dev/null || tail -n 20 $root/$v.eval.log; done
+[ $fail -eq 0 ] || { echo "an evaluation failed; logs in $root/*.eval.log" >&2; exit 1; }
+echo "total: $((t3 - t0)) s"
