@@ -253,20 +253,27 @@ def attention_overlay(image: np.ndarray, alpha: np.ndarray, grid: int, size: int
     return (np.clip(out, 0, 1) * 255).round().astype(np.uint8)
 
 
-def video_frame(image: np.ndarray, attention: np.ndarray | None, grid: int, caption: str = "") -> np.ndarray:
+def video_frame(image: np.ndarray, attention: np.ndarray | None, grid: int, caption: str = "",
+                num_horizons: int = 0) -> np.ndarray:
     """One video frame: [observation | alpha_1 over it | ... | alpha_H over it] with labels.
 
-    ``attention`` (H_q, N_v) or None (baseline: the observation alone)."""
+    ``attention`` (H_q, N_v), or None: the observation alone (baseline), or, with
+    ``num_horizons`` > 0, the observation repeated in the H_q panels without a heat map (the
+    final state of an episode, which the policy never attends to) so all frames share a size."""
     from PIL import Image, ImageDraw
 
     S = image.shape[0]
     size = max(S, 224 // S * S) if S < 224 else S
-    panels = [np.asarray(Image.fromarray(image).resize((size, size), Image.NEAREST))]
+    plain = np.asarray(Image.fromarray(image).resize((size, size), Image.NEAREST))
+    panels = [plain]
     labels = ["obs"]
     if attention is not None:
         for h in range(attention.shape[0]):
             panels.append(attention_overlay(image, attention[h], grid, size))
             labels.append(f"alpha t+{h + 1}")
+    else:
+        panels += [plain] * num_horizons
+        labels += ["(end)"] * num_horizons
     bar = 14
     canvas = Image.new("RGB", (size * len(panels), size + bar), (0, 0, 0))
     draw = ImageDraw.Draw(canvas)
@@ -280,6 +287,8 @@ def write_video(path: pathlib.Path, frames: Sequence[np.ndarray], fps: float = 1
     """Write ``frames`` as a GIF (pillow; no extra dependency) or, if imageio-ffmpeg is
     installed and ``fmt == "mp4"``, an MP4. Returns the written path."""
     path = pathlib.Path(path)
+    if not frames or len({f.shape for f in frames}) != 1:
+        raise ValueError(f"video frames must be non-empty and share one shape, got {sorted({f.shape for f in frames})}")
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "mp4":
         try:
@@ -331,6 +340,7 @@ def run_task(policy, pool: EnvPool, task: str, *, episodes: int, max_steps: int,
     frames: dict[int, list[np.ndarray]] = {i: [] for i in range(min(video, episodes))}
     key = _task_key(seed, task)
     live = sorted(obs)
+    n_att = policy.cfg.model.aimg.num_queries if policy.has_attention else 0
     n_success = 0
     calls = 0
     bar = tqdm(total=episodes, desc=f"{task:>12}", unit="ep", disable=not progress, leave=True, dynamic_ncols=True)
@@ -361,7 +371,8 @@ def run_task(policy, pool: EnvPool, task: str, *, episodes: int, max_steps: int,
                     if i in frames:
                         frames[i].append(video_frame(images[i], None, grid,
                                                      f"{task} seed {rec['seed']} t={rec['steps']} "
-                                                     f"{'SUCCESS' if rec['success'] else 'fail'}"))
+                                                     f"{'SUCCESS' if rec['success'] else 'fail'}",
+                                                     num_horizons=n_att))
                 else:
                     still.append(i)
             live = still

@@ -108,6 +108,9 @@ def test_evaluate_cli_results_table_video(tiny_export, tmp_path, capsys):
         # 3 decisions (6 steps / 2) + the final frame; obs + 4 horizon panels of 224 px
         assert im.n_frames == 4
         assert im.size[0] == 5 * 224 and im.size[1] > 224
+        for k in range(im.n_frames):
+            im.seek(k)
+            assert np.asarray(im.convert("RGB")).std() > 1  # not blank
 
 
 def test_unknown_task_is_one_error(tiny_export, tmp_path, capsys):
@@ -146,7 +149,11 @@ def test_attention_overlay_is_row_major_and_baseline_plain():
     assert diff[50, 50] == 0  # far cells untouched
     plain = evaluation.video_frame(img, None, grid=4)
     heat = evaluation.video_frame(img, np.stack([alpha] * 4), grid=4)
+    end = evaluation.video_frame(img, None, grid=4, num_horizons=4)  # final frame of an AIMG episode
     assert plain.shape[1] == 224 and heat.shape[1] == 5 * 224 and plain.shape[0] == heat.shape[0]
+    assert end.shape == heat.shape
+    with pytest.raises(ValueError, match="share one shape"):
+        evaluation.write_video(pathlib.Path("/nonexistent/x"), [plain, heat])
 
 
 def test_baseline_in_process_plain_frames(tmp_path):
