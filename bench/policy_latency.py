@@ -1,0 +1,156 @@
+"""mw_jax policy latency: observation -> 4-action chunk (jitted MotionWeavePolicy.sample_actions).
+
+  python bench/policy_latency.py [--config full] [--batch 1,25] [--iters 30] [--warmup 3]
+                                 [--num-steps 10] [--dtype bfloat16] [--param-dtype bfloat16]
+                                 [--breakdown] [--json PATH] [key=value ...]
+
+One call = VLM forward once (InternViT on the 448 px resize, projector, Qwen2 over the
+prompt + 4 action queries), AIMG, HRC, then ``--num-steps`` Euler steps of the DiT inside
+one ``jax.lax.fori_loop``; everything is one XLA program. Parameters are created on the
+device (``jax.jit(policy.init)``), then cast to ``--param-dtype`` (comma list: one row
+per dtype; float32 = as trained, bfloat16 = as a bf16 export). Inputs (fake_obs: uint8
+224 px images, tokens, mask, proprio) are on the device before timing: host->device
+copies, tokenisation and proprio normalisation are not in the numbers.
+
+Timing: AOT-compiled (``.lower().compile()``, compile time reported separately), 3 warm-up
+calls, then ``--iters`` calls each ended by ``block_until_ready``; median and p90.
+``--breakdown`` also times the encoder alone (VLM + AIMG + HRC), so the DiT steps cost
+about (total - encode).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+_ROOT = Path(__file__).resolve().parents[1]
+if str(_ROOT) not in sys.path:
+    sys.path.insert(0, str(_ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from bench.flops import decoder_tokens, inference_flops_per_sample, vision_tokens  # noqa: E402
+from mw_jax.config import load_config  # noqa: E402
+from mw_jax.policy import OBS_KEYS, MotionWeave, MotionWeavePolicy  # noqa: E402
+
+
+def _pct(xs, q):
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, max(0, int(round(q * (len(xs) - 1)))))]
+
+
+def versions() -> dict:
+    import flax
+
+    import jaxlib
+
+    return {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "flax": flax.__version__,
+            "python": platform.python_version()}
+
+
+def time_calls(fn, args, iters, warmup):
+    out = fn(*args)
+    jax.block_until_ready(out)
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        out = fn(*args)
+        jax.block_until_ready(out)
+        ts.append(time.perf_counter() - t)
+    return ts, out
+
+
+def cast_params(params, dtype):
+    dt = jnp.dtype(dtype)
+    return jax.jit(lambda p: jax.tree_util.tree_map(
+        lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, p))(params)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="full")
+    ap.add_argument("--batch", default="1,25")
+    ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--num-steps", type=int, default=10)
+    ap.add_argument("--dtype", default="bfloat16", help="compute dtype (model.dtype)")
+    ap.add_argument("--param-dtype", default="bfloat16", help="comma list of float32, bfloat16")
+    ap.add_argument("--breakdown", action="store_true", help="also time the encoder alone")
+    ap.add_argument("--json", default=None)
+    ap.add_argument("overrides", nargs="*", help="config overrides key=value")
+    a = ap.parse_args(argv)
+    cfg = load_config(a.config, [f"model.dtype={a.dtype}", *a.overrides])
+    pol = MotionWeavePolicy(cfg)
+    dev = jax.devices()[0]
+    rep = {"script": "policy_latency", "device": dev.device_kind, "platform": dev.platform,
+           "versions": versions(), "config": cfg.name, "command": " ".join(sys.argv), "rows": [], "notes": []}
+    print(f"policy_latency: {dev.device_kind} ({dev.platform}); {json.dumps(rep['versions'])}; config {cfg.name}; "
+          f"decoder tokens {decoder_tokens(cfg)}, vision tokens {vision_tokens(cfg)}; compute {a.dtype}", flush=True)
+    t0 = time.perf_counter()
+    params32 = jax.jit(pol.init)(jax.random.PRNGKey(0))
+    jax.block_until_ready(params32)
+    print(f"init on device: {time.perf_counter() - t0:.1f}s", flush=True)
+    sample = jax.jit(pol.sample_actions, static_argnames=("num_steps",))
+    encode = jax.jit(lambda p, o: pol.model.apply({"params": p}, o, method=MotionWeave.encode))
+    flops = inference_flops_per_sample(cfg, a.num_steps)
+    batches = [int(b) for b in a.batch.split(",") if b]
+    pdtypes = [d for d in a.param_dtype.split(",") if d]
+    for pd in pdtypes:
+        params = params32 if pd == "float32" else cast_params(params32, pd)
+        for B in batches:
+            obs = {k: jnp.asarray(v) for k, v in pol.fake_obs(B).items() if k in OBS_KEYS}
+            rng = jax.random.PRNGKey(1)
+            t0 = time.perf_counter()
+            compiled = sample.lower(params, obs, rng, num_steps=a.num_steps).compile()
+            t_compile = time.perf_counter() - t0
+            ts, out = time_calls(compiled, (params, obs, rng), a.iters, a.warmup)
+            assert out.shape == (B, cfg.model.action_horizon, cfg.model.action_dim)
+            assert bool(jnp.isfinite(out).all())
+            med = statistics.median(ts)
+            mem = (dev.memory_stats() or {}) if dev.platform != "cpu" else {}
+            row = {"part": "latency", "impl": "jax", "variant": "jit", "batch": B,
+                   "seq_len": decoder_tokens(cfg), "vision_tokens": vision_tokens(cfg),
+                   "dtype": f"{a.dtype} compute, {pd} params", "median_ms": 1e3 * med,
+                   "p90_ms": 1e3 * _pct(ts, 0.9), "min_ms": 1e3 * min(ts), "iters": a.iters,
+                   "num_steps": a.num_steps, "compile_s": t_compile,
+                   "infer_gflop_per_sample": flops / 1e9, "model_tflops": flops * B / med / 1e12,
+                   "peak_mem_gib": mem.get("peak_bytes_in_use", 0) / 2 ** 30 if mem else None}
+            if a.breakdown:
+                enc = encode.lower(params, obs).compile()
+                ets, _ = time_calls(enc, (params, obs), a.iters, a.warmup)
+                row["encode_ms"] = 1e3 * statistics.median(ets)
+                row["dit_step_ms"] = (row["median_ms"] - row["encode_ms"]) / a.num_steps
+            rep["rows"].append(row)
+            print("row:", json.dumps(row), flush=True)
+            if a.json:
+                Path(a.json).write_text(json.dumps(rep, indent=1))
+        del params
+    print(format_table(rep))
+    if a.json:
+        Path(a.json).write_text(json.dumps(rep, indent=1))
+    return rep
+
+
+def format_table(rep) -> str:
+    v = rep["versions"]
+    lines = [f"device {rep['device']}; jax {v['jax']}, flax {v['flax']}, python {v['python']}; config {rep['config']}",
+             "", "| mw_jax latency | batch | seq (dec/vis) | dtype | median ms | p90 ms | model TFLOP/s | peak GiB | compile s | encode ms | DiT step ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rep["rows"]:
+        f = lambda k, fmt=".2f": "-" if r.get(k) is None else format(r[k], fmt)  # noqa: E731
+        lines.append(f"| {r['variant']} | {r['batch']} | {r['seq_len']}/{r['vision_tokens']} | {r['dtype']} | "
+                     f"{r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['model_tflops']:.2f} | {f('peak_mem_gib')} | "
+                     f"{r['compile_s']:.1f} | {f('encode_ms')} | {f('dit_step_ms', '.3f')} |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
