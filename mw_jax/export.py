@@ -383,7 +383,7 @@ def check_export_dir(path: str | os.PathLike) -> None:
         raise ExportError(f"{p / 'metadata.json'} has no parameter listing; the export is partial")
 
 
-def _restore_export_params(path: pathlib.Path, shapes: dict[str, tuple], dtype=None):
+def _restore_export_params(path: pathlib.Path, shapes: dict[str, tuple]):
     import jax
     import orbax.checkpoint as ocp
 

@@ -133,6 +133,21 @@ def test_missing_file_named(tiny, tmp_path, remove):
         load_policy(bad)
 
 
+def test_partial_export(tiny, tmp_path):
+    bad = tmp_path / "exp"
+    shutil.copytree(tiny.exp, bad)
+    shutil.rmtree(bad / "params")
+    (bad / "params").mkdir()
+    with pytest.raises(ExportError, match="params/ is empty"):
+        load_policy(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(tiny.exp, bad)
+    text = (bad / "metadata.json").read_text()
+    (bad / "metadata.json").write_text(text[: len(text) // 2])  # truncated write
+    with pytest.raises(ExportError, match="metadata.json is not valid JSON"):
+        load_policy(bad)
+
+
 def test_not_a_checkpoint(tmp_path):
     with pytest.raises(ExportError, match="does not exist"):
         load_policy(tmp_path / "nope")
