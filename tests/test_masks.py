@@ -1,0 +1,118 @@
+"""masks: JAX ray-cast arm masks vs MuJoCo's OpenGL segmentation; FK; targets."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mw_jax import envs, masks
+
+RAYS = 32  # ray resolution (GL reference at the same resolution)
+GRID = 16
+
+
+def _frames(task, n=3, every=20, seed=3):
+    """n states along the expert trajectory of task: (env, list of (qpos, mocap_pos, mocap_quat, site_xpos, gl))."""
+    env = envs.make_env(task, seed, image_size=RAYS)
+    obs, _ = env.reset()
+    pol = envs.expert_policy(task)
+    r = mujoco.Renderer(env.model, RAYS, RAYS)
+    out = []
+    try:
+        for t in range(n * every):
+            obs, *_ = env.step(pol.get_action(obs))
+            if t % every == every - 1:
+                d = env.data
+                out.append((d.qpos.copy(), d.mocap_pos.copy(), d.mocap_quat.copy(), d.site_xpos.copy(),
+                            masks.gl_arm_mask(env.model, d, "corner4", RAYS, renderer=r)))
+    finally:
+        r.close()
+    return env, out
+
+
+@pytest.mark.parametrize("task", ["pick-place", "stick-pull", "shelf-place"])
+def test_matches_gl_segmentation(task):
+    env, fr = _frames(task)
+    try:
+        ren = masks.ArmMaskRenderer(env.model, "corner4", RAYS, batch_size=len(fr))
+        q, mp, mq, sx, gl = (np.stack(x) for x in zip(*fr))
+        got = ren.render(q, mp, mq, body_pos=env.model.body_pos, body_quat=env.model.body_quat,
+                         site_xpos=sx)
+    finally:
+        env.close()
+    assert got.shape == (len(fr), RAYS, RAYS) and got.dtype == bool
+    full = masks.iou(got, gl)
+    grid = masks.soft_iou(masks.area_fractions(got, GRID), masks.area_fractions(gl, GRID))
+    print(f"\n{task}: full-resolution IoU {full:.4f} ({RAYS}x{RAYS} rays vs GL), "
+          f"pixel agreement {(got == gl).mean():.4f}, {GRID}x{GRID} grid IoU {grid:.4f}, "
+          f"arm fraction {got.mean():.3f} vs {gl.mean():.3f}")
+    assert grid >= 0.95 and full >= 0.9
+
+
+def test_forward_kinematics_matches_mujoco():
+    env = envs.make_env("assembly", 11, image_size=16)
+    try:
+        obs, _ = env.reset()
+        pol = envs.expert_policy("assembly")
+        for _ in range(25):
+            obs, *_ = env.step(pol.get_action(obs))
+        m, d = env.model, env.data
+        fk = jax.jit(masks.make_forward_kinematics(m))
+        k = fk(*(jnp.asarray(x, jnp.float32) for x in (d.qpos, d.mocap_pos, d.mocap_quat, m.body_pos, m.body_quat)))
+        for name in ("xpos", "geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"):
+            np.testing.assert_allclose(np.asarray(k[name]).reshape(getattr(d, name).shape),
+                                       getattr(d, name), atol=2e-6, err_msg=name)
+    finally:
+        env.close()
+
+
+def test_arm_bodies_exclude_head():
+    env = envs.make_env("pick-place", 0, image_size=16)
+    try:
+        m = env.model
+        names = {m.body(int(b)).name for b in masks.arm_body_ids(m)}
+        assert set(masks.ARM_BODIES) <= names
+        assert not names & set(masks.HEAD_BODIES)
+        assert "head" in {m.body(int(b)).name for b in masks.arm_body_ids(m, include_head=True)}
+        assert not names & {"pedestal", "torso", "tablelink", "obj", "mocap"}
+    finally:
+        env.close()
+
+
+def test_primitives_wind_outward():
+    for gtype, size in [(2, [0.1, 0, 0]), (3, [0.05, 0.1, 0]), (5, [0.05, 0.1, 0]), (6, [0.1, 0.2, 0.3]),
+                        (4, [0.1, 0.2, 0.3])]:
+        tris = masks.primitive_triangles(gtype, np.array(size))
+        n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        assert ((n * tris.mean(1)).sum(-1) > 0).all(), gtype
+
+
+def test_area_fractions_and_motion_targets():
+    m = np.zeros((2, 8, 8), bool)
+    m[0, :4, :4] = True  # top-left quarter
+    m[1, 0, 7] = True
+    f = masks.area_fractions(m, 2)
+    np.testing.assert_allclose(f[0], [[1, 0], [0, 0]])
+    np.testing.assert_allclose(f[1], [[0, 1 / 16], [0, 0]])
+    mu = masks.motion_targets(f, 1e-3)
+    assert mu.shape == (2, 4) and mu.dtype == np.float32
+    np.testing.assert_allclose(mu.sum(-1), 1, rtol=1e-6)
+    np.testing.assert_allclose(mu[0], np.array([1.001, 0.001, 0.001, 0.001]) / 1.004, rtol=1e-6)
+    assert mu[1].argmax() == 1  # row-major: (row 0, col 1) -> token 1
+    mu_j = masks.motion_targets(jnp.asarray(f), 1e-3)
+    np.testing.assert_allclose(np.asarray(mu_j), mu, rtol=1e-6)
+    np.testing.assert_allclose(masks.motion_targets(np.zeros((3, 3)), 1e-3), np.full(9, 1 / 9), rtol=1e-6)
+    with pytest.raises(ValueError):
+        masks.area_fractions(np.zeros((1, 10, 10), bool), 4)
+
+
+def test_pack_roundtrip():
+    m = np.random.default_rng(0).random((3, 20, 20)) > 0.5
+    p = masks.pack_masks(m)
+    assert p.dtype == np.uint8 and p.shape == (3, 20, 3)
+    np.testing.assert_array_equal(masks.unpack_masks(p, 20), m)
