@@ -314,7 +314,7 @@ def compute_norm_stats(cfg, episodes: list[dict]) -> dict:
     allp = []
     for e in episodes:
         with np.load(episode_dir(root, e["task"], e["seed"]) / "data.npz") as z:
-            allp.append(z["proprio"])
+            allp.append(z["proprio"][:-1])  # the frames that are training samples (have an action)
     p = np.concatenate(allp).astype(np.float64)
     stats = {"proprio": {"mean": p.mean(0).tolist(), "std": p.std(0).tolist(),
                          "min": p.min(0).tolist(), "max": p.max(0).tolist(),
