@@ -106,56 +106,55 @@ def check_resume_config(workdir: pathlib.Path, cfg_dict: dict) -> None:
 
 
 def dataset_present(path: pathlib.Path) -> bool:
-    return path.exists() and any(path.iterdir())
+    """A complete dataset (datagen writes ``complete: true`` into the manifest last)."""
+    try:
+        return bool(json.loads((path / "manifest.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
 
 
 def generate_dataset(config_spec: str, overrides: list[str], path: pathlib.Path) -> None:
+    """Run ``python -m mw_jax.datagen`` (resumes a partial dataset)."""
+    import os
+
     cmd = [sys.executable, "-m", "mw_jax.datagen", "--config", config_spec, *overrides]
-    print(f"dataset {path} not found: generating it with {' '.join(cmd[1:])}", file=sys.stderr)
+    print(f"dataset {path} not found or incomplete: generating it with "
+          f"`python {' '.join(cmd[1:])}`", file=sys.stderr)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), env.get("PYTHONPATH")) if p)
     t = time.perf_counter()
-    r = subprocess.run(cmd, cwd=REPO_ROOT)
+    r = subprocess.run(cmd, env=env)
     if r.returncode != 0:
         raise SystemExit(f"train.py: error: dataset generation failed (exit {r.returncode})")
     if not dataset_present(path):
-        raise SystemExit(f"train.py: error: dataset generation finished but {path} is still empty")
+        raise SystemExit(f"train.py: error: dataset generation finished but {path} is not complete")
     print(f"dataset generated in {time.perf_counter() - t:.0f} s", file=sys.stderr)
 
 
-def make_data_source(cfg, policy, data_path: pathlib.Path, shard_index: int, shard_count: int):
-    """(DataSource, assets dict) for the MetaWorld dataset at ``data_path``."""
+def make_data_source(cfg, data_path: pathlib.Path, shard_index: int, shard_count: int):
+    """(DataSource, assets) for the dataset at ``data_path``; this host's shard of each batch.
+
+    The loader's stream is a function of (train.seed, epoch) only, so a resumed run asks
+    for it from the saved position (``start_step`` when the loader offers it; otherwise
+    the batches before it are drawn and dropped).
+    """
     from mw_jax import dataset as ds_lib
     from mw_jax import training
 
     dataset = ds_lib.MetaWorldDataset(str(data_path))
-    prompt_fn = None
-    try:
-        from mw_jax.prompt import PromptBuilder
-
-        prompt_fn = PromptBuilder(cfg).encode
-    except ImportError:
-        pass
     params = inspect.signature(ds_lib.make_loader).parameters
-    start_kw = next((k for k in ("start_step", "start", "skip") if k in params), None)
+    start_kw = next((k for k in ("start_step", "start") if k in params), None)
 
     def make_iterator(start):
         kwargs = dict(batch_size=cfg.train.batch_size // shard_count, seed=cfg.train.seed,
-                      prompt_fn=prompt_fn, shard_index=shard_index, shard_count=shard_count)
-        kwargs = {k: v for k, v in kwargs.items() if k in params}
+                      shard_index=shard_index, shard_count=shard_count)
         if start_kw is not None and start is not None:
             kwargs[start_kw] = start
         return iter(ds_lib.make_loader(dataset, cfg, **kwargs))
 
-    assets = {}
-    for name in ("norm_stats", "stats"):
-        if hasattr(dataset, name):
-            v = getattr(dataset, name)
-            assets["norm_stats"] = v() if callable(v) else v
-            break
-    for name in ("manifest",):
-        if hasattr(dataset, name):
-            v = getattr(dataset, name)
-            assets["dataset"] = v() if callable(v) else v
-    assets.setdefault("dataset", {"path": str(data_path)})
+    assets = {"norm_stats": getattr(dataset, "norm_stats", None),
+              "dataset": {"path": str(data_path), "num_samples": len(dataset),
+                          "manifest": getattr(dataset, "manifest", None)}}
     return training.LoaderData(make_iterator, supports_start=start_kw is not None), assets
 
 
@@ -179,9 +178,7 @@ def main(argv=None) -> int:
     if args.resume:
         check_resume_config(workdir, to_dict(cfg))
 
-    data_path = pathlib.Path(cfg.data.path)
-    if not data_path.is_absolute():
-        data_path = REPO_ROOT / data_path
+    data_path = pathlib.Path(cfg.data.path)  # relative to the working directory, as datagen's
     if not args.fake_data and not dataset_present(data_path):
         if args.no_datagen:
             raise UsageError(f"dataset not found at {data_path}: generate it with "
@@ -211,7 +208,12 @@ def main(argv=None) -> int:
         data = training.FakeData(policy, cfg.train.batch_size, cfg.train.seed, shard_index, shard_count)
         assets = {"dataset": {"fake": True}}
     else:
-        data, assets = make_data_source(cfg, policy, data_path, shard_index, shard_count)
+        from mw_jax.dataset import DatasetError
+
+        try:
+            data, assets = make_data_source(cfg, data_path, shard_index, shard_count)
+        except (DatasetError, ValueError) as e:
+            raise UsageError(str(e)) from None
     assets = {"config": to_dict(cfg), **assets}
 
     ts = training.make_train_step(policy, cfg, mesh)

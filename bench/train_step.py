@@ -1,0 +1,291 @@
+"""Benchmark one sharded train step: step time, throughput, MFU and peak memory per remat policy.
+
+    python bench/train_step.py                                   # full config, batch 16, remat none,dots,full
+    python bench/train_step.py --config configs/tiny.py --remat none,full --steps 5
+    python bench/train_step.py --remat dots train.mesh_fsdp=1 model.dtype=bfloat16
+
+Each remat policy runs in its own child process (so ``peak_bytes_in_use`` is that
+policy's peak and one OOM does not end the sweep). A child: builds the config with
+``model.remat=<policy>`` and ``train.batch_size=--batch``; creates the parameters and
+optimizer state directly on device (``jax.jit(init, out_shardings=...)``); compiles the
+step (timed); runs ``--warmup`` steps, then ``--steps`` timed steps, each ended by
+``block_until_ready``; reads the device's peak memory; frees the state and times an
+``--matmul``^3 bf16 matmul (the achievable peak of this device, measured in the same run).
+
+FLOPs (per train step, "model FLOPs", no recompute) with B the batch, T_v = (448/14)^2 + 1
+vision tokens, N_v visual tokens after pixel shuffle, S = L + N_a decoder tokens (prompt
+incl. image placeholders, then the action queries), H the action horizon:
+
+    fwd = sum over weight matrices W ("kernel" leaves) of 2 * |W| * tokens(W)
+          tokens = T_v for vlm/vision, N_v for vlm/projector, S for vlm/decoder,
+                   H + N_a for the heads (proprio/AIMG/HRC/DiT, < 1% of the total)
+        + sum over vision layers of 4 * T_v^2 * d_vision     (QK^T and AV)
+        + sum over decoder layers of 4 * S^2 * n_heads * head_dim  (full square: the causal
+          mask is applied, not skipped)
+    model FLOPs = 3 * B * fwd   (backward = 2 x forward); embeddings lookups count 0.
+
+MFU = model FLOPs / step time / measured bf16 matmul rate. "HFU (XLA)" uses the compiled
+step's own ``cost_analysis()['flops']`` instead, which includes remat recomputation.
+tokens/s counts decoder tokens (B * S per step). The table is printed last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import time
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+RESULT_TAG = "BENCH_RESULT "
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default="configs/full.py")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    p.add_argument("--batch", type=int, default=16, help="global batch size")
+    p.add_argument("--remat", default="none,dots,full", help="comma-separated remat policies")
+    p.add_argument("--steps", type=int, default=10, help="timed steps")
+    p.add_argument("--warmup", type=int, default=3, help="untimed steps after compilation")
+    p.add_argument("--matmul", type=int, default=None, help="matmul size (default 8192 on GPU, 1024 on CPU)")
+    p.add_argument("--timeout", type=int, default=1800, help="seconds per child")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    return p.parse_args(argv)
+
+
+# ----------------------------------------------------------------------------- FLOPs
+
+
+def model_flops_per_sample(cfg, param_shapes, decoder_tokens: int) -> dict[str, float]:
+    """Forward FLOPs per sample by component (see the module docstring)."""
+    import jax
+
+    from mw_jax.sharding import path_name
+
+    m = cfg.model
+    t_vision = m.vision.grid ** 2 + 1
+    n_heads_tokens = m.action_horizon + m.aimg.num_queries
+    out = {"vision": 0.0, "projector": 0.0, "decoder": 0.0, "heads": 0.0}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(param_shapes)[0]:
+        name = path_name(path)
+        if not name.endswith("kernel"):
+            continue
+        n = float(leaf.size)
+        if name.startswith("vlm/vision/"):
+            out["vision"] += 2 * n * t_vision
+        elif name.startswith("vlm/projector/"):
+            out["projector"] += 2 * n * m.num_visual_tokens
+        elif name.startswith("vlm/decoder/"):
+            out["decoder"] += 2 * n * decoder_tokens
+        else:
+            out["heads"] += 2 * n * n_heads_tokens
+    out["vision_attention"] = m.vision.num_layers * 4.0 * t_vision ** 2 * m.vision.hidden_size
+    d = m.decoder
+    out["decoder_attention"] = d.num_layers * 4.0 * decoder_tokens ** 2 * d.num_heads * d.head_dim
+    return out
+
+
+# ----------------------------------------------------------------------------- child
+
+
+def _cost_flops(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca["flops"]) if ca and "flops" in ca else None
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
+def _peak_bytes(device) -> int | None:
+    try:
+        stats = device.memory_stats()
+    except Exception:  # noqa: BLE001
+        return None
+    return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
+
+
+def measure_matmul(n: int, reps: int = 10) -> float:
+    """bf16 (n x n) @ (n x n) FLOP/s, median of ``reps`` runs after one warm-up."""
+    import jax
+    import jax.numpy as jnp
+
+    ka, kb = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(ka, (n, n), jnp.bfloat16)
+    b = jax.random.normal(kb, (n, n), jnp.bfloat16)
+    f = jax.jit(lambda a, b: a @ b)
+    f(a, b).block_until_ready()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        f(a, b).block_until_ready()
+        times.append(time.perf_counter() - t)
+    return 2.0 * n ** 3 / statistics.median(times)
+
+
+def run_child(args) -> dict:
+    import jax
+    import numpy as np
+
+    from mw_jax import sharding as shd
+    from mw_jax import training
+    from mw_jax.config import load_config
+    from mw_jax.policy import MotionWeavePolicy
+
+    remat = args.remat
+    cfg = load_config(args.config, [*args.overrides, f"model.remat={remat}",
+                                    f"train.batch_size={args.batch}"])
+    device = jax.devices()[0]
+    result = {"remat": remat, "config": cfg.name, "batch": args.batch, "device": device.device_kind,
+              "platform": device.platform, "num_devices": jax.device_count(), "dtype": cfg.model.dtype}
+    policy = MotionWeavePolicy(cfg)
+    mesh = shd.mesh_from_config(cfg.train)
+    result["mesh"] = dict(mesh.shape)
+    ts = training.make_train_step(policy, cfg, mesh)
+    n_params = sum(int(x.size) for x in jax.tree_util.tree_leaves(ts.state_shapes.params))
+    result["params"] = n_params
+
+    t = time.perf_counter()
+    state = ts.init(jax.random.PRNGKey(0))  # created sharded on device, never on the host
+    jax.block_until_ready(state)
+    result["init_s"] = time.perf_counter() - t
+    host_batch = policy.fake_batch(args.batch, seed=0)
+    batch = ts.shard(host_batch)
+    decoder_tokens = host_batch["tokens"].shape[1] + cfg.model.aimg.num_queries
+
+    t = time.perf_counter()
+    compiled = ts.step.lower(state, batch).compile()
+    result["compile_s"] = time.perf_counter() - t
+    result["xla_flops"] = _cost_flops(compiled)
+    try:
+        ma = compiled.memory_analysis()
+        result["xla_temp_bytes"] = int(ma.temp_size_in_bytes)
+    except Exception:  # noqa: BLE001
+        result["xla_temp_bytes"] = None
+
+    for _ in range(args.warmup):
+        state, metrics = compiled(state, batch)
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(args.steps):
+        t = time.perf_counter()
+        state, metrics = compiled(state, batch)
+        jax.block_until_ready((state, metrics))
+        times.append(time.perf_counter() - t)
+    result["loss"] = float(metrics["loss"])
+    result["step_s"] = statistics.median(times)
+    result["step_s_min"] = min(times)
+    result["peak_bytes"] = _peak_bytes(device)
+
+    fl = model_flops_per_sample(cfg, ts.state_shapes.params, decoder_tokens)
+    result["model_flops"] = 3.0 * args.batch * sum(fl.values())
+    result["flops_by_component"] = {k: 3.0 * args.batch * v for k, v in fl.items()}
+    result["samples_per_s"] = args.batch / result["step_s"]
+    result["decoder_tokens"] = decoder_tokens
+    result["tokens_per_s"] = args.batch * decoder_tokens / result["step_s"]
+
+    del state, metrics, compiled, batch
+    n = args.matmul or (8192 if device.platform == "gpu" else 1024)
+    result["matmul_n"] = n
+    result["matmul_flops_per_s"] = measure_matmul(n)
+    result["mfu"] = result["model_flops"] / result["step_s"] / result["matmul_flops_per_s"]
+    if result["xla_flops"]:
+        result["hfu_xla"] = result["xla_flops"] / result["step_s"] / result["matmul_flops_per_s"]
+    _ = np  # keep numpy imported for jax's sake on some hosts
+    return result
+
+
+# ----------------------------------------------------------------------------- parent
+
+
+def versions() -> dict:
+    import importlib.metadata as md
+
+    out = {}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = "-"
+    for pkg in ("jax-cuda12-plugin", "jax-cuda13-plugin", "nvidia-cudnn-cu12"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return out
+
+
+def _fmt_bytes(b):
+    return "-" if b is None else f"{b / 2**30:.2f} GiB"
+
+
+def print_table(results: list[dict], args) -> None:
+    ok = [r for r in results if "error" not in r]
+    head = ok[0] if ok else {}
+    print()
+    print(f"device: {head.get('device', '?')} x{head.get('num_devices', '?')} ({head.get('platform', '?')}), "
+          f"mesh {head.get('mesh')}, config {args.config} {' '.join(args.overrides)}, "
+          f"global batch {args.batch}, dtype {head.get('dtype')}, params {head.get('params', 0) / 1e6:.1f} M")
+    print("versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + f", python {sys.version.split()[0]}")
+    if ok:
+        r0 = ok[0]
+        print(f"matmul bf16 {r0['matmul_n']}^3: {r0['matmul_flops_per_s'] / 1e12:.1f} TFLOP/s (measured); "
+              f"model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP (decoder tokens/sample {r0['decoder_tokens']})")
+    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU", "HFU(XLA)", "peak mem", "compile s"]
+    rows = []
+    for r in results:
+        if "error" in r:
+            rows.append([r["remat"], "error: " + r["error"][:60], "", "", "", "", "", ""])
+            continue
+        rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", f"{r['samples_per_s']:.2f}",
+                     f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%",
+                     f"{100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "-",
+                     _fmt_bytes(r["peak_bytes"]), f"{r['compile_s']:.1f}"])
+    widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
+    print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
+    for row in rows:
+        print("  ".join(str(x).ljust(w) for x, w in zip(row, widths)))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.child:
+        print(RESULT_TAG + json.dumps(run_child(args)), flush=True)
+        return 0
+    results = []
+    for remat in [r.strip() for r in args.remat.split(",") if r.strip()]:
+        cmd = [sys.executable, __file__, "--child", "--config", args.config, "--batch", str(args.batch),
+               "--remat", remat, "--steps", str(args.steps), "--warmup", str(args.warmup),
+               *(["--matmul", str(args.matmul)] if args.matmul else []), *args.overrides]
+        print(f"== remat={remat}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+        try:
+            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
+                                  env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+        except subprocess.TimeoutExpired:
+            results.append({"remat": remat, "error": f"timeout after {args.timeout} s"})
+            continue
+        sys.stderr.write(proc.stderr[-4000:])
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_TAG)]
+        if proc.returncode != 0 or not lines:
+            err = proc.stderr.strip().splitlines()
+            msg = next((ln for ln in reversed(err) if "RESOURCE_EXHAUSTED" in ln or "Error" in ln),
+                       err[-1] if err else f"exit {proc.returncode}")
+            results.append({"remat": remat, "error": msg.strip()})
+            continue
+        r = json.loads(lines[-1][len(RESULT_TAG):])
+        print(RESULT_TAG + json.dumps(r), flush=True)
+        results.append(r)
+    print_table(results, args)
+    return 0 if any("error" not in r for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
