@@ -7,8 +7,9 @@
 One call = VLM forward once (InternViT on the 448 px resize, projector, Qwen2 over the
 prompt + 4 action queries), AIMG, HRC, then ``--num-steps`` Euler steps of the DiT inside
 one ``jax.lax.fori_loop``; everything is one XLA program. Parameters are created on the
-device (``jax.jit(policy.init)``), then cast to ``--param-dtype`` (comma list: one row
-per dtype; float32 = as trained, bfloat16 = as a bf16 export). Inputs (fake_obs: uint8
+device (``jax.jit(policy.init)``, cast to ``--param-dtype`` inside the same jit; comma
+list: one set of rows per dtype; float32 = as trained, bfloat16 = as a bf16 export).
+Peak memory is the process's high-water mark (parameters included) after each row. Inputs (fake_obs: uint8
 224 px images, tokens, mask, proprio) are on the device before timing: host->device
 copies, tokenisation and proprio normalisation are not in the numbers.
 
@@ -68,10 +69,10 @@ def time_calls(fn, args, iters, warmup):
     return ts, out
 
 
-def cast_params(params, dtype):
+def cast_tree(params, dtype):
+    """Floating leaves to ``dtype`` (inside the jitted init, so no float32 copy stays alive)."""
     dt = jnp.dtype(dtype)
-    return jax.jit(lambda p: jax.tree_util.tree_map(
-        lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, p))(params)
+    return jax.tree_util.tree_map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
 
 
 def main(argv=None):
@@ -94,17 +95,16 @@ def main(argv=None):
            "versions": versions(), "config": cfg.name, "command": " ".join(sys.argv), "rows": [], "notes": []}
     print(f"policy_latency: {dev.device_kind} ({dev.platform}); {json.dumps(rep['versions'])}; config {cfg.name}; "
           f"decoder tokens {decoder_tokens(cfg)}, vision tokens {vision_tokens(cfg)}; compute {a.dtype}", flush=True)
-    t0 = time.perf_counter()
-    params32 = jax.jit(pol.init)(jax.random.PRNGKey(0))
-    jax.block_until_ready(params32)
-    print(f"init on device: {time.perf_counter() - t0:.1f}s", flush=True)
     sample = jax.jit(pol.sample_actions, static_argnames=("num_steps",))
     encode = jax.jit(lambda p, o: pol.model.apply({"params": p}, o, method=MotionWeave.encode))
     flops = inference_flops_per_sample(cfg, a.num_steps)
     batches = [int(b) for b in a.batch.split(",") if b]
     pdtypes = [d for d in a.param_dtype.split(",") if d]
     for pd in pdtypes:
-        params = params32 if pd == "float32" else cast_params(params32, pd)
+        t0 = time.perf_counter()
+        params = jax.jit(lambda r, pd=pd: cast_tree(pol.init(r), pd))(jax.random.PRNGKey(0))
+        jax.block_until_ready(params)
+        print(f"init on device ({pd} params): {time.perf_counter() - t0:.1f}s", flush=True)
         for B in batches:
             obs = {k: jnp.asarray(v) for k, v in pol.fake_obs(B).items() if k in OBS_KEYS}
             rng = jax.random.PRNGKey(1)

@@ -1,0 +1,276 @@
+#!/usr/bin/env bash
+# Benchmark suite for issue #7, in ONE GPU call (< 9 minutes on an H100):
+#   ceilings -> mw_jax train step -> peer train (eager) -> mw_jax latency -> peer latency (eager)
+#   -> masks (if bench/masks.py exists) -> peer torch.compile train / latency (if time is left)
+# then one combined markdown table (card, versions) printed last.
+#
+#   [OUT=dir] bash bench/suite.sh            # from the repo root; logs + JSON go to $OUT
+#
+# Every part runs in its own process under `timeout`; a global deadline (SUITE_BUDGET s,
+# default 520) bounds the whole suite, and each part keeps back the minimum time of the
+# essential parts after it, so a slow compile cannot starve them. Knobs (env):
+#   SUITE_BUDGET=520        whole-suite deadline in seconds
+#   SUITE_CONFIG=full       mw_jax config for every part
+#   SUITE_REMAT=full        remat policy of the mw_jax train step (full = the peer's checkpointing)
+#   SUITE_TRAIN_STEP_ARGS   arguments for bench/train_step.py when it exists (default: none)
+#   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
+#   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
+#   SUITE_COMPILE=auto      auto: compiled peer variants only if >= 150 s / 90 s are left; 0: never; 1: try
+#   SUITE_XLA_CACHE=0       1: persistent XLA compilation cache in /tmp (faster reruns on a warm
+#                           machine; the compile times reported are then cache hits)
+#   SUITE_BATCH=16 SUITE_LAT_BATCH=1,25 SUITE_ITERS=30 SUITE_STEPS=20 SUITE_CEIL_ARGS=""
+#                           sizes (the CPU smoke test: SUITE_CONFIG=tiny SUITE_BATCH=2 SUITE_LAT_BATCH=1,2
+#                           SUITE_ITERS=3 SUITE_STEPS=2 SUITE_CEIL_ARGS="--n 256 --copy-mib 8")
+#   PYTHON                  interpreter (default python3)
+set -u -o pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+cd "$ROOT"
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
+PY=${PYTHON:-$(command -v python3 || command -v python)}
+OUTDIR=${OUT:-$(mktemp -d /tmp/mw_bench.XXXXXX)}
+mkdir -p "$OUTDIR"
+BUDGET=${SUITE_BUDGET:-520}
+CONFIG=${SUITE_CONFIG:-full}
+REMAT=${SUITE_REMAT:-full}
+COMPILE=${SUITE_COMPILE:-auto}
+export SUITE_BATCH=${SUITE_BATCH:-16}
+LAT_BATCH=${SUITE_LAT_BATCH:-1,25}
+ITERS=${SUITE_ITERS:-30}
+STEPS=${SUITE_STEPS:-20}
+START=$(date +%s)
+STATUS="$OUTDIR/status.tsv"
+: > "$STATUS"
+if [ "${SUITE_XLA_CACHE:-0}" = 1 ]; then
+  export JAX_COMPILATION_CACHE_DIR=/tmp/mw_jax_xla_cache
+  export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+fi
+
+left() { echo $(( BUDGET - ($(date +%s) - START) )); }
+
+# run_part NAME CAP RESERVE CMD...   (RESERVE: seconds kept back for the parts after this one)
+run_part() {
+  local name=$1 cap=$2 reserve=$3; shift 3
+  local avail=$(( $(left) - reserve - 12 ))
+  local t=$(( cap < avail ? cap : avail ))
+  if [ "$t" -lt 20 ]; then
+    printf '%s\tskipped\t0\tno time left (%ss)\n' "$name" "$(left)" >> "$STATUS"
+    echo "=== $name: skipped, $(left)s left"
+    return 0
+  fi
+  echo "=== $name (timeout ${t}s, $(left)s left): $*"
+  local t0=$(date +%s)
+  timeout -k 10 "$t" "$@" 2>&1 | tee "$OUTDIR/$name.log"
+  local rc=${PIPESTATUS[0]}
+  local dt=$(( $(date +%s) - t0 ))
+  local note=""
+  [ "$rc" = 124 ] || [ "$rc" = 137 ] && note="timed out after ${t}s"
+  printf '%s\t%s\t%s\t%s\n' "$name" "$rc" "$dt" "$note" >> "$STATUS"
+  echo "=== $name: rc=$rc in ${dt}s"
+  return 0
+}
+
+{
+  echo "suite start $(date -u +%FT%TZ); budget ${BUDGET}s; config $CONFIG; out $OUTDIR"
+  nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv,noheader 2>/dev/null || echo "no nvidia-smi"
+  git -C "$ROOT" rev-parse --short HEAD 2>/dev/null
+} | tee "$OUTDIR/machine.txt"
+
+# Reserves = the minimum times of the essential parts still to come:
+#   mw_jax train 120, peer train 60, mw_jax latency 90, peer latency 45, masks 40.
+# shellcheck disable=SC2086
+run_part ceilings 75 355 "$PY" bench/ceilings.py ${SUITE_CEIL_ARGS:-} --json "$OUTDIR/ceilings.json"
+
+if [ -f bench/train_step.py ]; then
+  # the other engineer's sharded step; one child per remat policy (--timeout is per child)
+  if [ -n "${SUITE_TRAIN_STEP_ARGS:-}" ]; then
+    read -r -a TS_ARGS <<< "$SUITE_TRAIN_STEP_ARGS"
+  else
+    TS_ARGS=(--config "$CONFIG" --remat "$REMAT" --batch "$SUITE_BATCH" --steps 10 --timeout 200)
+  fi
+  run_part train_step 210 235 "$PY" bench/train_step.py "${TS_ARGS[@]}"
+  if ! grep -q $'^train_step\t0\t' "$STATUS"; then
+    run_part quick_step 180 235 "$PY" bench/quick_step.py --remat "$REMAT" --batch "$SUITE_BATCH" --config "$CONFIG"
+  fi
+else
+  run_part quick_step 210 235 "$PY" bench/quick_step.py --remat "$REMAT" --batch "$SUITE_BATCH" --config "$CONFIG"
+fi
+
+run_part peer_train 100 175 "$PY" bench/peer_torch.py --config "$CONFIG" --mode train --batch "$SUITE_BATCH" \
+  --steps "$STEPS" --json "$OUTDIR/peer_train.json"
+
+run_part jax_latency 150 85 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
+  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --json "$OUTDIR/jax_latency.json"
+
+run_part peer_latency 75 40 "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency --latency-batch "$LAT_BATCH" \
+  --iters "$ITERS" --json "$OUTDIR/peer_latency.json"
+
+if [ -f bench/masks.py ]; then
+  # its defaults are its GPU-host command (--rays 64,224 --batch 256,32); EGL for the GL reference
+  export MUJOCO_GL=${MUJOCO_GL:-egl}
+  # shellcheck disable=SC2086
+  run_part masks 90 0 "$PY" bench/masks.py ${SUITE_MASKS_ARGS:-}
+fi
+
+if [ "$COMPILE" != 0 ]; then
+  L=$(left)
+  if [ "$COMPILE" = 1 ] || [ "$L" -ge 150 ]; then
+    run_part peer_train_compile $(( L - 20 )) 0 "$PY" bench/peer_torch.py --config "$CONFIG" --mode train \
+      --batch "$SUITE_BATCH" --steps "$STEPS" --compile --no-eager --compile-budget $(( L - 80 > 30 ? L - 80 : 30 )) \
+      --json "$OUTDIR/peer_train_compile.json"
+  else
+    printf 'peer_train_compile\tskipped\t0\tonly %ss left (needs 150)\n' "$L" >> "$STATUS"
+  fi
+  L=$(left)
+  if [ "$COMPILE" = 1 ] || [ "$L" -ge 90 ]; then
+    run_part peer_latency_compile $(( L - 15 )) 0 "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency \
+      --latency-batch "$LAT_BATCH" --iters "$ITERS" --compile --no-eager --compile-mode reduce-overhead \
+      --compile-budget $(( L - 60 > 20 ? L - 60 : 20 )) --json "$OUTDIR/peer_latency_compile.json"
+  else
+    printf 'peer_latency_compile\tskipped\t0\tonly %ss left (needs 90)\n' "$L" >> "$STATUS"
+  fi
+fi
+
+echo "suite parts done in $(( $(date +%s) - START ))s"
+"$PY" - "$OUTDIR" "$CONFIG" <<'PYEOF' | tee "$OUTDIR/summary.md"
+import json, os, re, sys
+from pathlib import Path
+out, config = Path(sys.argv[1]), sys.argv[2]
+sys.path.insert(0, ".")
+from bench.flops import decoder_tokens, peak_for, train_flops_per_sample, vision_tokens
+from mw_jax.config import load_config
+
+cfg = load_config(config)
+def load(name):
+    p = out / f"{name}.json"
+    try:
+        return json.loads(p.read_text())
+    except Exception:
+        return None
+status = {}
+for line in (out / "status.tsv").read_text().splitlines():
+    parts = line.split("\t") + ["", "", ""]
+    status[parts[0]] = (parts[1], parts[2], parts[3])
+def st(name):
+    if name not in status:
+        return "not run"
+    rc, dt, note = status[name]
+    s = "ok" if rc == "0" else ("skipped" if rc == "skipped" else f"rc={rc}")
+    return f"{s} {dt}s" + (f" ({note})" if note else "")
+def f(x, fmt=".1f"):
+    return "-" if x is None else format(x, fmt)
+
+ceil = (load("ceilings") or {}).get("results", {})
+device, versions = None, {}
+for name in ("jax_latency", "peer_train", "peer_latency"):
+    d = load(name)
+    if d:
+        device = device or d.get("device")
+        versions.update(d.get("versions", {}))
+for r in ceil.values():
+    device = device or r.get("device")
+    versions.update(r.get("versions", {}))
+peak, hbm = peak_for(device or "")
+mm = {k: v.get("matmul_tflops") for k, v in ceil.items() if "error" not in v}
+
+rows = []
+def add(part, impl, variant, batch, dtype, med, p90, sps, tflops, peak_gib, comp, stat):
+    mfu = f(100 * tflops / peak) if (tflops and peak) else "-"
+    ref = mm.get(impl)
+    mfu_m = f(100 * tflops / ref) if (tflops and ref) else "-"
+    rows.append(f"| {part} | {impl} | {variant} | {batch} | {dtype} | {f(med, '.2f')} | {f(p90, '.2f')} | "
+                f"{f(sps, '.2f')} | {f(tflops)} | {mfu} | {mfu_m} | {f(peak_gib, '.2f')} | {f(comp)} | {stat} |")
+
+for k, r in ceil.items():
+    if "error" in r:
+        rows.append(f"| ceiling | {k} | | | | | | | | | | | | error: {r['error'][:120]} |")
+        continue
+    pct = f"{100 * r['matmul_tflops'] / peak:.0f}% of vendor peak; " if peak else ""
+    rows.append(f"| ceiling: bf16 matmul {r['n']}^3 | {k} | | | bf16 | | | | {r['matmul_tflops']:.1f} | | | | | "
+                f"{st('ceilings')}; {pct}copy {r['copy_tbps']:.2f} TB/s ({r['copy_kind']}"
+                + (f"; {100 * r['copy_tbps'] / hbm:.0f}% of {hbm} TB/s" if hbm else "") + ") |")
+
+tflop = train_flops_per_sample(cfg)
+# mw_jax train step: quick_step's table (| remat | step s | samples/s | XLA TFLOP/s | MFU % | peak GiB | compile s | loss |)
+for name in ("train_step", "quick_step"):
+    log = out / f"{name}.log"
+    if not log.exists():
+        continue
+    found = False
+    if name == "quick_step":
+        for line in log.read_text().splitlines():
+            m = re.match(r"^\|\s*(none|full|dots)\s*\|(.*)\|\s*$", line)
+            if m:
+                c = [x.strip() for x in m.group(2).split("|")]
+                step_s, sps = float(c[0]), float(c[1])
+                add("train step", "jax", f"jit, remat={m.group(1)}", int(os.environ.get("SUITE_BATCH", 16)), "bf16 compute, fp32 params",
+                    1e3 * step_s, None, sps, tflop * sps / 1e12, float(c[4]), float(c[5]),
+                    f"{st(name)}; XLA-counted {c[2]} TFLOP/s; loss {c[6]}")
+                found = True
+    else:
+        for line in log.read_text().splitlines():
+            if not line.startswith("BENCH_RESULT "):
+                continue
+            r = json.loads(line[len("BENCH_RESULT "):])
+            sps = r["samples_per_s"]
+            add("train step", "jax", f"train_step.py, remat={r['remat']}", r["batch"], r.get("dtype", "") + " compute, fp32 params",
+                1e3 * r["step_s"], None, sps, tflop * sps / 1e12,
+                (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
+                f"{st(name)}; its MFU {100 * r['mfu']:.1f}% of its matmul {r['matmul_flops_per_s'] / 1e12:.0f} TFLOP/s"
+                + (f", HFU(XLA) {100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "") + f"; loss {r['loss']:.3f}")
+            found = True
+        for line in log.read_text().splitlines():
+            if "error:" in line and not line.startswith("BENCH_RESULT"):
+                rows.append(f"| train step | jax | train_step.py | | | | | | | | | | | {line.strip()[:200]} |")
+    if not found:
+        rows.append(f"| train step | jax | {name} | | | | | | | | | | | {st(name)} |")
+
+for name in ("peer_train", "peer_train_compile"):
+    d = load(name)
+    if not d:
+        if name in status:
+            rows.append(f"| train step | torch | {name} | | | | | | | | | | | {st(name)} |")
+        continue
+    for r in d["rows"]:
+        add("train step", "torch", r["variant"], r["batch"], r["dtype"], r["step_ms"], r["p90_ms"],
+            r["samples_per_s"], r["model_tflops"], r["peak_mem_gib"], r["first_step_s"],
+            f"{st(name)}; loss {r['loss']:.3f}")
+    for n in d.get("notes", []):
+        rows.append(f"| train step | torch | note | | | | | | | | | | | {n[:200]} |")
+
+for name, impl in (("jax_latency", "jax"), ("peer_latency", "torch"), ("peer_latency_compile", "torch")):
+    d = load(name)
+    if not d:
+        if name in status:
+            rows.append(f"| latency | {impl} | {name} | | | | | | | | | | | {st(name)} |")
+        continue
+    for r in d["rows"]:
+        add("latency obs->chunk", impl, r["variant"], r["batch"], r["dtype"], r["median_ms"], r["p90_ms"],
+            r["batch"] / (r["median_ms"] / 1e3), r["model_tflops"], r["peak_mem_gib"],
+            r.get("compile_s", r.get("first_call_s")), st(name))
+    for n in d.get("notes", []):
+        rows.append(f"| latency | {impl} | note | | | | | | | | | | | {n[:200]} |")
+
+if "masks" in status:
+    log = out / "masks.log"
+    last = [l for l in log.read_text().splitlines() if l.strip()][-1:] if log.exists() else []
+    rows.append(f"| masks | jax | bench/masks.py | | | | | | | | | | | {st('masks')}; see masks.log"
+                + (f"; last line: {last[0][:150]}" if last else "") + " |")
+
+print()
+print(f"## mw_jax vs PyTorch peer — {device}")
+print()
+print("versions: " + ", ".join(f"{k} {v}" for k, v in sorted(versions.items())))
+mt = (out / "machine.txt").read_text().strip().splitlines() if (out / "machine.txt").exists() else []
+if len(mt) > 1:
+    print("card (nvidia-smi): " + mt[1] + (f"; commit {mt[2]}" if len(mt) > 2 else ""))
+print(f"config {config}: decoder tokens {decoder_tokens(cfg)}, vision tokens {vision_tokens(cfg)}; "
+      f"train {tflop / 1e9:.0f} GFLOP/sample (bench/flops.py); vendor peak {peak} TFLOP/s bf16 dense, {hbm} TB/s")
+print("MFU = analytic model FLOP/s / vendor dense bf16 peak; 'vs matmul' = / the measured 8192^3 matmul of the same framework.")
+print("Latency samples/s = batch / median. compile s: mw_jax XLA compile; torch: first call (eager warm-up or torch.compile).")
+print()
+print("| part | impl | variant | batch | dtype | median ms | p90 ms | samples/s | model TFLOP/s | MFU % | MFU % vs matmul | peak GiB | compile / first s | status |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+print("\n".join(rows))
+PYEOF
+echo "logs and JSON in $OUTDIR; total $(( $(date +%s) - START ))s"
