@@ -254,8 +254,17 @@ for name, impl in (("jax_latency", "jax"), ("peer_latency", "torch"), ("peer_lat
 if "masks" in status:
     log = out / "masks.log"
     last = [l for l in log.read_text().splitlines() if l.strip()][-1:] if log.exists() else []
-    rows.append(f"| masks | jax | bench/masks.py | | | | | | | | | | | {st('masks')}; see masks.log"
-                + (f"; last line: {last[0][:150]}" if last else "") + " |")
+    text = log.read_text().splitlines() if log.exists() else []
+    hdr = next((i for i, l in enumerate(text) if l.startswith("| device | rays")), None)
+    cols = [c.strip() for c in text[hdr].strip("|").split("|")] if hdr is not None else []
+    body = [l for l in text[hdr + 2:] if l.startswith("|")] if hdr is not None else []
+    for l in body:  # its own table, folded into the status column
+        vals = [c.strip() for c in l.strip("|").split("|")]
+        rows.append(f"| masks | jax | bench/masks.py | | | | | | | | | | | {st('masks')}; "
+                    + "; ".join(f"{c} {v}" for c, v in zip(cols, vals)) + " |")
+    if not body:
+        tail = (last[0] if last else "").replace("|", "/")[:150]
+        rows.append(f"| masks | jax | bench/masks.py | | | | | | | | | | | {st('masks')}; see masks.log; {tail} |")
 
 print()
 print(f"## mw_jax vs PyTorch peer — {device}")
@@ -266,7 +275,7 @@ if len(mt) > 1:
     print("card (nvidia-smi): " + mt[1] + (f"; commit {mt[2]}" if len(mt) > 2 else ""))
 print(f"config {config}: decoder tokens {decoder_tokens(cfg)}, vision tokens {vision_tokens(cfg)}; "
       f"train {tflop / 1e9:.0f} GFLOP/sample (bench/flops.py); vendor peak {peak} TFLOP/s bf16 dense, {hbm} TB/s")
-print("MFU = analytic model FLOP/s / vendor dense bf16 peak; 'vs matmul' = / the measured 8192^3 matmul of the same framework.")
+print("MFU = analytic model FLOP/s / vendor dense bf16 peak; 'vs matmul' = / the measured bf16 matmul (ceilings) of the same framework.")
 print("Latency samples/s = batch / median. compile s: mw_jax XLA compile; torch: first call (eager warm-up or torch.compile).")
 print()
 print("| part | impl | variant | batch | dtype | median ms | p90 ms | samples/s | model TFLOP/s | MFU % | MFU % vs matmul | peak GiB | compile / first s | status |")
