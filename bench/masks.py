@@ -140,8 +140,9 @@ def main():
         from mw_jax.config import load_config
         from mw_jax.dataset import MetaWorldDataset, make_loader
 
-        cfg = load_config(args.config, [f"data.path={args.loader}"])
         ds = MetaWorldDataset(args.loader)
+        cfg = load_config(args.config, [f"data.path={args.loader}", f"data.image_size={ds.image_size}",
+                                        f"data.mask_resolution={ds.mask_resolution}"])
         it = make_loader(ds, cfg, cfg.train.batch_size, seed=0,
                          prompt_fn=lambda s: (np.arange(8, dtype=np.int32), np.ones(8, bool)))
         next(it)

@@ -288,8 +288,8 @@ def make_forward_kinematics(model):
     Returns ``fk(qpos, mocap_pos, mocap_quat, body_pos, body_quat) -> dict`` with
     geom_xpos (ngeom, 3), geom_xmat (ngeom, 3, 3), site_xpos, site_xmat, cam_xpos,
     cam_xmat. A ``lax.scan`` over bodies in index order (parents first), which on CPU
-    is ~100x faster than ``mjx.kinematics`` here (its jitted call measured 0.9 s per
-    frame on the 2-core CI box); ``kinematics="mjx"`` in :class:`ArmMaskRenderer` uses
+    is far faster than ``mjx.kinematics`` here (its jitted call measured ~0.9 s per
+    frame on the 2-core CI box, compile 20+ s; 4-frame mask batch 0.07 s vs 61 s); ``kinematics="mjx"`` in :class:`ArmMaskRenderer` uses
     MJX instead. Tests check both against native MuJoCo.
     """
     import jax.numpy as jnp
