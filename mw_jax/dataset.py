@@ -129,18 +129,24 @@ class MetaWorldDataset:
         return cache[ep]
 
 
-def _sample_indices(n: int, seed: int, shard_index: int, shard_count: int) -> Iterator[int]:
-    epoch = 0
+def _sample_indices(n: int, seed: int, shard_index: int, shard_count: int, skip: int = 0) -> Iterator[int]:
+    """This shard's sample stream: epoch permutations of [0, n), ``skip`` samples dropped."""
+    per_epoch = len(range(shard_index, n, shard_count))
+    if per_epoch == 0:
+        raise ValueError(f"shard {shard_index}/{shard_count} of {n} samples is empty")
+    epoch, offset = divmod(int(skip), per_epoch)
     while True:
         perm = np.random.default_rng([seed, epoch]).permutation(n)
-        yield from perm[shard_index::shard_count].tolist()
+        yield from perm[shard_index::shard_count][offset:].tolist()
+        offset = 0
         epoch += 1
 
 
 def make_loader(dataset: MetaWorldDataset, cfg, batch_size: int, seed: int = 0,
                 prompt_fn: Callable[[str], tuple] | None = None, shard_index: int = 0,
                 shard_count: int = 1, num_motion_horizons: int | None = None,
-                prefetch: int = 4, with_index: bool = False) -> Iterator[dict[str, np.ndarray]]:
+                prefetch: int = 4, with_index: bool = False,
+                start_step: int = 0) -> Iterator[dict[str, np.ndarray]]:
     """Infinite iterator of numpy batches (see module doc); ``batch_size`` is per host.
 
     ``prompt_fn(instruction) -> (ids int32 (L,), mask bool (L,))``; default
@@ -217,7 +223,8 @@ def make_loader(dataset: MetaWorldDataset, cfg, batch_size: int, seed: int = 0,
         return out
 
     def batches() -> Iterator[dict[str, np.ndarray]]:
-        it = _sample_indices(dataset.num_samples, seed, shard_index, shard_count)
+        it = _sample_indices(dataset.num_samples, seed, shard_index, shard_count,
+                             skip=int(start_step or 0) * batch_size)
         while True:
             yield build([next(it) for _ in range(batch_size)])
 

@@ -118,6 +118,13 @@ def test_shards_disjoint_and_seeded(tiny):
     assert idx(5, 0, 2, n // 2) != a
     full = idx(3, 0, 1, n)
     assert len(set(full)) == n  # one epoch visits every sample once
+    # start_step resumes the same stream (across an epoch boundary, too)
+    it = make_loader(ds, cfg, 3, seed=0, prompt_fn=fn, with_index=True, prefetch=0)
+    seq = [next(it) for _ in range(n // 3 + 3)]
+    k = n // 3 + 1
+    res = next(make_loader(ds, cfg, 3, seed=0, prompt_fn=fn, with_index=True, prefetch=0, start_step=k))
+    np.testing.assert_array_equal(res["episode"], seq[k]["episode"])
+    np.testing.assert_array_equal(res["t"], seq[k]["t"])
 
 
 def test_throughput(tiny):
