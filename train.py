@@ -229,10 +229,13 @@ def main(argv=None) -> int:
             log.info("--resume: no complete checkpoint in %s; starting from scratch", ckpt.directory)
         rng = jax.random.PRNGKey(cfg.train.seed)
         state = ts.init(rng)
-        if args.init_from:
-            params = weights.merge_into_policy(jax.device_get(state.params), vlm_params)
-            state = ts.init_from_params(params, state.rng)
-            del params, vlm_params
+        if args.init_from:  # random heads, pretrained VLM; free the random state first
+            params, rng = jax.device_get(state.params), state.rng
+            del state
+            params = weights.merge_into_policy(params, vlm_params)
+            del vlm_params
+            state = ts.init_from_params(params, rng)
+            del params
         data_position = 0
     workdir.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:
