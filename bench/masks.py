@@ -70,12 +70,31 @@ def gl_masks(env, st, size: int, camera: str):
     return np.stack(out), len(out) / dt
 
 
-def episode_seconds(task: str, image_size: int, length: int) -> float:
-    from mw_jax import datagen
+def episode_seconds(task: str, image_size: int, length: int, measured: int = 40) -> float:
+    """Seconds for one recorded expert episode of ``length`` steps (``measured`` steps
+    with rendering timed, scaled)."""
+    from mw_jax import envs
 
-    t = time.perf_counter()
-    datagen.rollout(task, 1_000_000, length, image_size, "corner4", False)
-    return time.perf_counter() - t
+    env = envs.make_env(task, 1_000_000, image_size=image_size, max_steps=length)
+    pol = envs.expert_policy(task)
+    try:
+        obs, _ = env.reset()
+        env.render_rgb()
+        t = time.perf_counter()
+        for _ in range(measured):
+            obs, *_ = env.step(pol.get_action(obs))
+            env.render_rgb()
+        return (time.perf_counter() - t) / measured * (length + 1)
+    finally:
+        env.close()
+
+
+def print_table(rows):
+    print("\n| device | rays | batch | compile s | ray-cast masks/s | GL masks/s | IoU full | IoU 16x16 | full datagen est. min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for d, R, B, c, r, g, f, gr, e in rows:
+        print(f"| {d} | {R}x{R} | {B} | {c:.1f} | {r:.1f} | {g:.1f} | {f:.4f} | {gr:.4f} | {e:.1f} |")
+    sys.stdout.flush()
 
 
 def main():
@@ -106,7 +125,8 @@ def main():
     cell = args.mesh_cell if args.mesh_cell == "auto" else float(args.mesh_cell)
     rows = []
     ep_s = episode_seconds(args.task, args.episode_image_size, 175)
-    print(f"one 175-step expert episode with {args.episode_image_size}px RGB: {ep_s:.2f} s (CPU)", flush=True)
+    print(f"one 175-step expert episode with {args.episode_image_size}px RGB: {ep_s:.2f} s (CPU, "
+          f"estimated from 40 steps)", flush=True)
     for R, B in zip(rays, batches):
         n = args.frames or 2 * B
         env, st = collect_states(args.task, n)
@@ -135,6 +155,8 @@ def main():
         total_masks = 6 * 25 * 176
         est = 6 * 25 * 1.05 * ep_s / max(1, args.workers) + total_masks / ray_ps
         rows.append((device, R, B, compile_s, ray_ps, gl_ps, full, grid, est / 60))
+        if len(rows) < len(rays):
+            print_table(rows)  # partial table, in case a time limit stops the next size
 
     if args.loader:
         from mw_jax.config import load_config
@@ -152,10 +174,7 @@ def main():
         print(f"loader: {50 * cfg.train.batch_size / (time.perf_counter() - t):.0f} samples/s "
               f"({ds.image_size}px, batch {cfg.train.batch_size})")
 
-    print("\n| device | rays | batch | compile s | ray-cast masks/s | GL masks/s | IoU full | IoU 16x16 | full datagen est. min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    for d, R, B, c, r, g, f, gr, e in rows:
-        print(f"| {d} | {R}x{R} | {B} | {c:.1f} | {r:.1f} | {g:.1f} | {f:.4f} | {gr:.4f} | {e:.1f} |")
+    print_table(rows)
 
 
 if __name__ == "__main__":

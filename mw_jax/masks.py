@@ -5,11 +5,14 @@ to the visual-token grid. :class:`ArmMaskRenderer` computes those masks for a wh
 of recorded states at once, on whatever JAX backend exists (GPU in production, CPU in
 tests), instead of one OpenGL segmentation render per frame:
 
-1. **Kinematics** with MJX: a render-only copy of the MuJoCo model (collisions disabled:
+1. **Kinematics**: geom/site/camera poses for every ``qpos`` (+ mocap) of the batch from
+   :func:`make_forward_kinematics` (pure JAX, ``lax.scan`` over the body tree; matches
+   ``mj_kinematics`` to 1e-7). ``kinematics="mjx"`` uses ``mjx.kinematics`` +
+   ``mjx.camlight`` instead, on a render-only copy of the model (collisions disabled:
    ``geom_contype = geom_conaffinity = 0``, because ``mjx.put_model`` rejects MetaWorld's
-   cylinder-box pairs) gives geom/site/camera poses for every ``qpos`` (+ mocap) of the batch.
-   The MJX model is closed over by the jitted function (passing it as an argument costs
-   ~1.5 s of static-field hashing per call).
+   cylinder-box pairs); it gives the same masks but was ~800x slower on CPU here. Either
+   way the model is closed over by the jitted function (passing an MJX model as an
+   argument costs ~1.5 s of static-field hashing per call).
 2. **Scene triangles**: every element MuJoCo draws by default — geoms and sites of groups
    0-2 (``mjv_defaultOption``) with alpha > 0 — as triangles in its local frame: meshes
    as stored, primitives (plane, sphere, capsule, ellipsoid, cylinder, box) tessellated
