@@ -133,7 +133,6 @@ def measure_matmul(n: int, reps: int = 10) -> float:
 
 def run_child(args) -> dict:
     import jax
-    import numpy as np
 
     from mw_jax import sharding as shd
     from mw_jax import training
@@ -199,7 +198,6 @@ def run_child(args) -> dict:
     result["mfu"] = result["model_flops"] / result["step_s"] / result["matmul_flops_per_s"]
     if result["xla_flops"]:
         result["hfu_xla"] = result["xla_flops"] / result["step_s"] / result["matmul_flops_per_s"]
-    _ = np  # keep numpy imported for jax's sake on some hosts
     return result
 
 

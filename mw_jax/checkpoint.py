@@ -43,12 +43,13 @@ def _handlers() -> dict[str, Any]:
 
 
 def _manager(directory: pathlib.Path, *, keep: int | None = None, async_save: bool = True,
-             read_only: bool = False) -> ocp.CheckpointManager:
+             create: bool = True) -> ocp.CheckpointManager:
+    # Readers use create=False and never save (orbax's read_only=True logs warnings on
+    # every open); without max_to_keep nothing is ever deleted.
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep,
-        create=not read_only,
+        create=create,
         enable_async_checkpointing=async_save,
-        read_only=read_only,
     )
     return ocp.CheckpointManager(directory, options=options, item_names=ITEMS, item_handlers=_handlers())
 
@@ -136,7 +137,7 @@ def _read_only_manager(run_dir) -> ocp.CheckpointManager:
     directory = checkpoint_dir(run_dir)
     if not directory.exists():
         raise FileNotFoundError(f"no checkpoints directory {directory}")
-    return _manager(directory, async_save=False, read_only=True)
+    return _manager(directory, async_save=False, create=False)
 
 
 def _resolve_step(mngr: ocp.CheckpointManager, run_dir, step: int | None) -> int:
