@@ -9,32 +9,35 @@
 # 3. evaluates each on the paper's protocol (25 episodes per task on the shared eval seeds,
 #    175-step limit, replan every 2 steps) and prints the tables.
 # Outputs: runs/ablation/<variant>/ (checkpoints, metrics.jsonl, eval/results.json, eval/table.md).
-# VARIANTS="aimg aimg_hrc" limits the variants; EVAL_EPISODES overrides the 25 episodes.
+# VARIANTS="aimg aimg_hrc" limits the variants; EVAL_EPISODES overrides the 25 episodes;
+# TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds) bound each phase to fit a fixed lease: a run
+# stopped by TRAIN_TIMEOUT is evaluated at its last saved checkpoint (the tables name the step).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${1:-3000}; shift || true
 variants=${VARIANTS:-"baseline aimg_no_lmotion aimg aimg_hrc"}
 episodes=${EVAL_EPISODES:-25}
 py=${PYTHON:-python3}
-root=runs/ablation
+config=${CONFIG:-configs/small.py}
+root=${ROOT:-runs/ablation}
 mkdir -p "$root"
 n=$(echo $variants | wc -w)
 cores=$(nproc)
 
 t0=$(date +%s)
-$py -m mw_jax.datagen --config configs/small.py data.workers=$(( cores > 2 ? cores - 1 : 1 )) "$@"
+$py -m mw_jax.datagen --config $config data.workers=$(( cores > 2 ? cores - 1 : 1 )) "$@"
 t1=$(date +%s)
 echo "datagen: $((t1 - t0)) s"
 
 frac=$(python3 -c "print(round(0.9 / $n, 3))")
 pids=()
 for v in $variants; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac $py train.py --config configs/small.py:$v --workdir $root/$v \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${TRAIN_TIMEOUT:-0} $py train.py --config $config:$v --workdir $root/$v \
     --overwrite --no-progress --no-datagen train.steps=$steps "$@" > $root/$v.train.log 2>&1 &
   pids+=($!)
 done
 fail=0
-for p in "${pids[@]}"; do wait $p || fail=1; done
+for p in "${pids[@]}"; do wait $p || { rc=$?; [ $rc -eq 124 ] || fail=1; }; done
 t2=$(date +%s)
 echo "training ($n variants concurrently, $steps steps each): $((t2 - t1)) s"
 for v in $variants; do tail -n 3 $root/$v.train.log; done
@@ -43,7 +46,7 @@ for v in $variants; do tail -n 3 $root/$v.train.log; done
 workers=$(( cores / n > 1 ? cores / n : 1 ))
 pids=()
 for v in $variants; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac $py evaluate.py --checkpoint $root/$v --episodes $episodes \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${EVAL_TIMEOUT:-0} $py evaluate.py --checkpoint $root/$v --episodes $episodes \
     --workers $workers --video 1 --no-progress --out $root/$v/eval > $root/$v.eval.log 2>&1 &
   pids+=($!)
 done
