@@ -198,6 +198,12 @@ def main(argv=None) -> int:
         from mw_jax import weights
 
         cfg, vlm_params = weights.load_internvl(args.init_from, base=cfg)
+        if cfg.data.tokenizer == "offline":
+            # the checkpoint's vocabulary and <IMG_CONTEXT> id come with its own tokenizer
+            from mw_jax.config import apply_overrides
+
+            cfg = apply_overrides(cfg, {"data.tokenizer": str(args.init_from)})
+            log.info("tokenizer: %s (from --init-from)", args.init_from)
     policy = MotionWeavePolicy(cfg)
     mesh = shd.mesh_from_config(cfg.train)
     shard_index, shard_count = shd.host_data_shard()

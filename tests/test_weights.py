@@ -282,3 +282,28 @@ def test_expected_shapes_match_init_and_merge_into_policy():
     bad["decoder"] = dict(bad["decoder"], norm={"scale": jnp.ones(7)})
     with pytest.raises(WeightLoadError, match="vlm/decoder/norm/scale: policy"):
         merge_into_policy(policy, {"params": bad})
+
+
+def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path):
+    """train.py --init-from: the VLM starts from the converted weights (lr 0 keeps them),
+    the heads start fresh, and the checkpoint's tokenizer setting is adopted."""
+    import train
+    from mw_jax.checkpoint import load_assets, load_params
+
+    run = tmp_path / "run"
+    train.main(["--config", "tiny", "--workdir", str(run), "--init-from", str(ckpt), "--fake-data",
+                "--no-progress", "train.steps=1", "train.learning_rate=0.0", "train.save_every=1"])
+    params = load_params(run)
+    _, vlm = load_internvl(ckpt, cache_dir=tmp_path / "cache")
+    np.testing.assert_array_equal(np.asarray(params["vlm"]["decoder"]["embed_tokens"]["embedding"]),
+                                  vlm["decoder"]["embed_tokens"]["embedding"])
+    flat_run = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(params["vlm"])[0]}
+    flat_hf = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(
+        {k: v for k, v in vlm.items()})[0]}
+    shared = set(flat_run) & set(flat_hf)
+    assert len(shared) > 20
+    for k in shared:
+        np.testing.assert_array_equal(np.asarray(flat_run[k]), np.asarray(flat_hf[k]), err_msg=k)
+    cfg = load_assets(run)["config"]
+    assert cfg["model"]["vision"]["hidden_size"] == 64  # derived from the checkpoint, not tiny's 32
+    assert cfg["data"]["tokenizer"] == str(ckpt)
