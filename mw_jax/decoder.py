@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from mw_jax.config import DecoderConfig
 from mw_jax.vision import INIT_STD, RMSNorm, dense, remat_block
+from mw_jax.sharding import constrain
 
 
 def rope_cos_sin(position_ids, head_dim: int, theta: float, dtype):
@@ -137,7 +138,7 @@ class Qwen2Decoder(nn.Module):
         cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
         x = inputs_embeds.astype(self.dtype)
         for layer in self.layers:
-            x = layer(x, mask, cos, sin)
+            x = constrain(layer(x, mask, cos, sin), ("batch", "seq", "embed"))
         x = self.norm(x)
         if self.is_initializing():  # create every param when initialised through __call__ alone
             self.embed_tokens(jnp.zeros((1, 1), jnp.int32))

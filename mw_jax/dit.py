@@ -26,6 +26,7 @@ import jax.numpy as jnp
 
 from mw_jax.attention import MultiHeadAttention
 from mw_jax.config import DiTConfig
+from mw_jax.sharding import constrain
 
 
 def timestep_sinusoid(tau, dim: int = 256, scale: float = 1000.0):
@@ -105,6 +106,7 @@ class ActionDiT(nn.Module):
         for i in range(c_.depth):
             x = block(W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype,
                       name=f"block_{i}")(x, c, cross_ctx)
+            x = constrain(x, ("batch", "seq", "embed"))
 
         x = x[:, -H:]
         shift, scale = jnp.split(

@@ -43,6 +43,7 @@ from mw_jax.losses import motion_kl_loss
 from mw_jax.proprio import ProprioEncoder
 from mw_jax.vision import as_dtype
 from mw_jax.vlm import VLM, preprocess_images
+from mw_jax.sharding import constrain
 
 OBS_KEYS = ("image", "tokens", "token_mask", "proprio")
 
@@ -75,9 +76,9 @@ class MotionWeave(nn.Module):
         c = self.cfg
         pixels = preprocess_images(obs["image"], c.vision.image_size)
         out = self.vlm(pixels, obs["tokens"], obs["token_mask"])
-        A = out["A"]
-        V = out["V"] if c.visual_source == "decoder" else out["V_proj"]
-        P = self.proprio(obs["proprio"])
+        A = constrain(out["A"], ("batch", None, "embed"))
+        V = constrain(out["V"] if c.visual_source == "decoder" else out["V_proj"], ("batch", None, "embed"))
+        P = constrain(self.proprio(obs["proprio"]), ("batch", "embed"))
         if not c.use_aimg:
             return A, P, None
         M, logits, _ = self.aimg(A, V, P)

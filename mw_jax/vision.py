@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from mw_jax.config import VisionConfig
+from mw_jax.sharding import constrain
 
 INIT_STD = 0.02
 
@@ -179,5 +180,5 @@ class InternViT(nn.Module):
         cls = jnp.broadcast_to(self.cls_token.astype(self.dtype), (b, 1, x.shape[-1]))
         x = jnp.concatenate([cls, x], axis=1) + self.position_embedding.astype(self.dtype)
         for layer in self.layers:
-            x = layer(x)
+            x = constrain(layer(x), ("batch", "seq", "embed"))
         return x

@@ -165,3 +165,20 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
         assert abs(float(metrics[k]) - float(setup["ref_metrics"][k])) <= 1e-5, k
     assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
     assert int(new_state.step) == 1
+
+
+def test_model_constrains_activations_to_the_batch_axes():
+    """Inside the train step's activation mesh the residual streams of the ViT, decoder and
+    DiT and the head inputs carry batch-sharding constraints; outside it, none."""
+    policy = MotionWeavePolicy(load_config("tiny"))
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    batch = policy.fake_batch(8)
+    trace = lambda: str(jax.make_jaxpr(policy.compute_loss)(params, batch, jax.random.PRNGKey(0)))  # noqa: E731
+    assert "sharding_constraint" not in trace()
+    mesh = shd.make_mesh(2, 4)
+    with shd.activation_mesh(mesh):
+        jaxpr = trace()
+    cfg = policy.cfg.model
+    blocks = cfg.vision.num_layers + cfg.decoder.num_layers + cfg.dit.depth
+    assert jaxpr.count("sharding_constraint") >= blocks + 3
+    assert "('data', 'fsdp')" in jaxpr
