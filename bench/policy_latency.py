@@ -41,9 +41,7 @@ from mw_jax.config import load_config  # noqa: E402
 from mw_jax.policy import OBS_KEYS, MotionWeave, MotionWeavePolicy  # noqa: E402
 
 
-def _pct(xs, q):
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, max(0, int(round(q * (len(xs) - 1)))))]
+from bench.ceilings import _pct  # noqa: E402
 
 
 def versions() -> dict:

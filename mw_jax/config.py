@@ -150,19 +150,23 @@ class ModelConfig:
 # ----------------------------------------------------------------------------- data / train
 
 
+# The paper's six MetaWorld v3 tasks (mw_jax.envs maps them to env ids and experts).
+PAPER_TASKS: tuple[str, ...] = (
+    "pick-place",
+    "disassemble",
+    "stick-pull",
+    "assembly",
+    "shelf-place",
+    "hand-insert",
+)
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """Where the dataset lives and how it is generated (see ``mw_jax.data``)."""
 
     path: str = "data/metaworld"
-    tasks: tuple[str, ...] = (
-        "pick-place",
-        "disassemble",
-        "stick-pull",
-        "assembly",
-        "shelf-place",
-        "hand-insert",
-    )
+    tasks: tuple[str, ...] = PAPER_TASKS
     episodes_per_task: int = 25
     episode_length: int = 175
     image_size: int = 224

@@ -29,16 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from mw_jax.config import PAPER_TASKS
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-TASKS: tuple[str, ...] = (
-    "pick-place",
-    "disassemble",
-    "stick-pull",
-    "assembly",
-    "shelf-place",
-    "hand-insert",
-)
+TASKS: tuple[str, ...] = PAPER_TASKS
 
 # Plain-English instructions (one per task; the language input l of the policy).
 INSTRUCTIONS: dict[str, str] = {
