@@ -266,6 +266,25 @@ def _config_from_dict(d: dict, where: str):
 # ----------------------------------------------------------------------------- export
 
 
+def _read_run(run_dir: pathlib.Path, step: int | None):
+    """A training run's checkpoint ``step`` (latest if None) -> (step, assets, cfg, params), checked."""
+    from mw_jax import checkpoint
+
+    step = checkpoint.latest_step(run_dir) if step is None else int(step)
+    if step is None:
+        raise ExportError(f"run dir {run_dir} has no complete checkpoint in {checkpoint.checkpoint_dir(run_dir)}")
+    try:
+        assets = checkpoint.load_assets(run_dir, step)
+    except FileNotFoundError as e:
+        raise ExportError(str(e)) from None
+    if "config" not in assets:
+        raise ExportError(f"checkpoint {step} of {run_dir} has no config in its assets")
+    cfg = _config_from_dict(assets["config"], f"{run_dir} step {step}")
+    params = checkpoint.load_params(run_dir, step)
+    check_params_match(cfg, param_shapes(params), f"{run_dir} step {step}")
+    return step, assets, cfg, params
+
+
 def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, step: int | None = None,
                       dtype: str = "float32", force: bool = False) -> pathlib.Path:
     """Write a self-contained export of checkpoint ``step`` (default: latest) of ``run_dir``.
@@ -288,18 +307,7 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
         raise ExportError(f"{out_dir} already exists (pass force=True / --force to replace it)")
     if not checkpoint.checkpoint_dir(run_dir).exists():
         raise ExportError(f"{run_dir} is not a run dir: it has no checkpoints/ directory")
-    step = checkpoint.latest_step(run_dir) if step is None else int(step)
-    if step is None:
-        raise ExportError(f"no complete checkpoint in {checkpoint.checkpoint_dir(run_dir)}")
-    try:
-        assets = checkpoint.load_assets(run_dir, step)
-    except FileNotFoundError as e:
-        raise ExportError(str(e)) from None
-    if "config" not in assets:
-        raise ExportError(f"checkpoint {step} of {run_dir} has no config in its assets")
-    cfg = _config_from_dict(assets["config"], f"{run_dir} step {step}")
-    params = checkpoint.load_params(run_dir, step)
-    check_params_match(cfg, param_shapes(params), f"{run_dir} step {step}")
+    step, assets, cfg, params = _read_run(run_dir, step)
     if dtype == "bfloat16":
         params = jax.tree_util.tree_map(
             lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
@@ -420,18 +428,7 @@ def load_policy(path: str | os.PathLike, step: int | None = None, *, num_denoise
         raise ExportError(f"checkpoint {p} does not exist")
     if checkpoint.checkpoint_dir(p).exists() and not (p / "metadata.json").exists():
         kind = "run"
-        step_ = checkpoint.latest_step(p) if step is None else int(step)
-        if step_ is None:
-            raise ExportError(f"run dir {p} has no complete checkpoint in {checkpoint.checkpoint_dir(p)}")
-        try:
-            assets = checkpoint.load_assets(p, step_)
-        except FileNotFoundError as e:
-            raise ExportError(str(e)) from None
-        if "config" not in assets:
-            raise ExportError(f"checkpoint {step_} of {p} has no config in its assets")
-        cfg = _config_from_dict(assets["config"], f"{p} step {step_}")
-        params = checkpoint.load_params(p, step_)
-        check_params_match(cfg, param_shapes(params), f"{p} step {step_}")
+        step_, assets, cfg, params = _read_run(p, step)
         norm = parse_norm_stats(assets.get("norm_stats"), cfg.model.proprio_dim)
         manifest = make_manifest(cfg, assets.get("dataset"))
         metadata = {"format": "run", "source_run": str(p), "step": int(step_), "dtype": "float32",
