@@ -13,6 +13,7 @@
 #   SUITE_CONFIG=full       mw_jax config for every part
 #   SUITE_REMAT=full        remat policy of the mw_jax train step (full = the peer's checkpointing)
 #   SUITE_TRAIN_STEP_ARGS   arguments for bench/train_step.py when it exists (default: none)
+#   SUITE_TRAIN_CAP=210     seconds for the train_step part (all its remat children)
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
 #   SUITE_COMPILE=auto      auto: compiled peer variants only if >= 150 s / 90 s are left; 0: never; 1: try
@@ -88,7 +89,7 @@ if [ -f bench/train_step.py ]; then
   else
     TS_ARGS=(--config "$CONFIG" --remat "$REMAT" --batch "$SUITE_BATCH" --steps 10 --timeout 200)
   fi
-  run_part train_step 210 235 "$PY" bench/train_step.py "${TS_ARGS[@]}"
+  run_part train_step "${SUITE_TRAIN_CAP:-210}" 235 "$PY" bench/train_step.py "${TS_ARGS[@]}"
   if ! grep -q $'^train_step\t0\t' "$STATUS"; then
     run_part quick_step 180 235 "$PY" bench/quick_step.py --remat "$REMAT" --batch "$SUITE_BATCH" --config "$CONFIG"
   fi
