@@ -229,6 +229,9 @@ class EnvPool:
 # ----------------------------------------------------------------------------- video
 
 
+PARTIAL_RESULTS = "results.partial.json"  # the tasks finished so far, while a run is going
+
+
 def _heat_colors(v: np.ndarray) -> np.ndarray:
     """v in [0, 1] (...,) -> jet-like RGB in [0, 1] (..., 3)."""
     return np.clip(np.stack([1.5 - np.abs(4 * v - 3), 1.5 - np.abs(4 * v - 2), 1.5 - np.abs(4 * v - 1)], -1), 0, 1)
@@ -484,6 +487,13 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             task_times[task] = round(time.perf_counter() - t, 2)
             records.extend(recs)
             videos.extend(vids)
+            # a run stopped later (timeout, crash) keeps the tasks it finished
+            partial = {"schema_version": RESULTS_SCHEMA_VERSION, "checkpoint": str(policy.source),
+                       "protocol": protocol, "tasks_done": list(task_times), "episodes": records,
+                       "summary": summarize(records, list(task_times)), "timing": {"per_task_s": task_times}}
+            tmp = out / "results.partial.json.tmp"
+            tmp.write_text(json.dumps(partial, indent=2) + "\n")
+            os.replace(tmp, out / PARTIAL_RESULTS)
     summary = summarize(records, tasks)
     meta = policy.metadata
     method = f"{policy.name} (step {meta.get('step')})"
@@ -515,6 +525,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
         notes.append(f"\n\\* Avg. over the {summary['num_tasks']} evaluated task(s) only.")
     md = f"# Evaluation of {method}\n\n{table}\n" + "\n".join(notes) + "\n"
     (out / "results.md").write_text(md)
+    (out / PARTIAL_RESULTS).unlink(missing_ok=True)
     results["paths"] = {"results_json": str(out / "results.json"), "results_md": str(out / "results.md")}
     if print_table:
         print(table)

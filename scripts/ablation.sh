@@ -11,7 +11,8 @@
 # Outputs: runs/ablation/<variant>/ (checkpoints, metrics.jsonl, eval/results.json, eval/table.md).
 # VARIANTS="aimg aimg_hrc" limits the variants; EVAL_EPISODES overrides the 25 episodes;
 # TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds) bound each phase to fit a fixed lease: a run
-# stopped by TRAIN_TIMEOUT is evaluated at its last saved checkpoint (the tables name the step).
+# stopped by TRAIN_TIMEOUT is evaluated at its last saved checkpoint (the tables name the step);
+# one stopped by EVAL_TIMEOUT keeps the tasks it finished in eval/results.partial.json.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${1:-3000}; shift || true
@@ -50,9 +51,16 @@ for v in $variants; do
     --workers $workers --video 1 --no-progress --out $root/$v/eval > $root/$v.eval.log 2>&1 &
   pids+=($!)
 done
-for p in "${pids[@]}"; do wait $p || fail=1; done
+for p in "${pids[@]}"; do wait $p || { rc=$?; [ $rc -eq 124 ] || fail=1; }; done  # 124: EVAL_TIMEOUT, partial kept
 t3=$(date +%s)
 echo "evaluation: $((t3 - t2)) s"
-for v in $variants; do echo "## $v"; cat $root/$v/eval/*.md 2>/dev/null || tail -n 20 $root/$v.eval.log; done
+for v in $variants; do
+  echo "## $v"
+  if [ -f $root/$v/eval/results.md ]; then cat $root/$v/eval/results.md
+  elif [ -f $root/$v/eval/results.partial.json ]; then
+    echo "(stopped by EVAL_TIMEOUT; finished tasks only)"
+    $py -c "import json,sys; s=json.load(open(sys.argv[1]))['summary']; print({t: r['success_rate'] for t, r in s['per_task'].items()})" $root/$v/eval/results.partial.json
+  else tail -n 20 $root/$v.eval.log; fi
+done
 [ $fail -eq 0 ] || { echo "an evaluation failed; logs in $root/*.eval.log" >&2; exit 1; }
 echo "total: $((t3 - t0)) s"

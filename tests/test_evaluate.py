@@ -173,3 +173,29 @@ def test_baseline_in_process_plain_frames(tmp_path):
 
     with Image.open(res["videos"][0]) as im:
         assert im.size[0] == 224 and im.n_frames == e["steps"] + 1
+
+
+def test_interrupted_evaluation_keeps_finished_tasks(tiny_export, tmp_path, monkeypatch):
+    """A run that dies in its second task leaves the first task's episodes on disk
+    (results.partial.json); a run that finishes removes the partial file."""
+    out = tmp_path / "eval"
+    real_run_task = evaluation.run_task
+
+    def dies_on_second_task(policy, pool, task, **kw):
+        if task == "hand-insert":
+            raise KeyboardInterrupt("stopped")  # what a timeout's SIGINT or a crash looks like here
+        return real_run_task(policy, pool, task, **kw)
+
+    monkeypatch.setattr(evaluation, "run_task", dies_on_second_task)
+    with pytest.raises(KeyboardInterrupt):
+        evaluation.evaluate(str(tiny_export), tasks=["pick-place", "hand-insert"], episodes=1, max_steps=2,
+                            workers=0, out_dir=out, progress=False, print_table=False)
+    part = json.loads((out / evaluation.PARTIAL_RESULTS).read_text())
+    assert part["tasks_done"] == ["pick-place"] and not (out / "results.json").exists()
+    assert [e["task"] for e in part["episodes"]] == ["pick-place"]
+    assert part["summary"]["per_task"]["pick-place"]["episodes"] == 1
+
+    monkeypatch.setattr(evaluation, "run_task", real_run_task)
+    evaluation.evaluate(str(tiny_export), tasks=["pick-place"], episodes=1, max_steps=2, workers=0,
+                        out_dir=out, progress=False, print_table=False)
+    assert (out / "results.json").exists() and not (out / evaluation.PARTIAL_RESULTS).exists()
