@@ -44,10 +44,27 @@ echo "training ($n variants concurrently, $steps steps each): $((t2 - t1)) s"
 for v in $variants; do tail -n 3 $root/$v.train.log; done
 [ $fail -eq 0 ] || { echo "a training run failed; logs in $root/*.train.log" >&2; exit 1; }
 
+# every variant is evaluated at the same step: the newest one all runs saved (the last
+# step unless TRAIN_TIMEOUT stopped one of them between saves)
+step=$($py - $root $variants <<'PYEOF'
+import sys
+from mw_jax.checkpoint import checkpoint_dir
+root, variants = sys.argv[1], sys.argv[2:]
+common = None
+for v in variants:
+    d = checkpoint_dir(f"{root}/{v}")
+    steps = {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
+    common = steps if common is None else common & steps
+if not common:
+    sys.exit(f"no checkpoint step saved by all of {variants} under {root}")
+print(max(common))
+PYEOF
+)
+echo "evaluating every variant at step $step"
 workers=$(( cores / n > 1 ? cores / n : 1 ))
 pids=()
 for v in $variants; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${EVAL_TIMEOUT:-0} $py evaluate.py --checkpoint $root/$v --episodes $episodes \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${EVAL_TIMEOUT:-0} $py evaluate.py --checkpoint $root/$v --step $step --episodes $episodes \
     --workers $workers --video 1 --no-progress --out $root/$v/eval > $root/$v.eval.log 2>&1 &
   pids+=($!)
 done
