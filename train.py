@@ -220,7 +220,9 @@ def main(argv=None) -> int:
             data, assets = make_data_source(cfg, data_path, shard_index, shard_count)
         except (DatasetError, ValueError) as e:
             raise UsageError(str(e)) from None
-    assets = {"config": to_dict(cfg), **assets}
+    from mw_jax.export import git_commit
+
+    assets = {"config": to_dict(cfg), "git_commit": git_commit(), **assets}
 
     ts = training.make_train_step(policy, cfg, mesh)
     ckpt = checkpoint.Checkpointer(workdir, save_every=cfg.train.save_every,

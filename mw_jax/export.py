@@ -19,7 +19,8 @@ directory is renamed into place atomically, so a crashed export leaves no ``--ou
                           "shadows", "tasks", "use_prev_proprio", "rotate_180",
                           "dataset": <the dataset manifest as saved>}
     metadata.json        {"format", "source_run", "step", "dtype", "mw_jax_version",
-                          "git_commit", "jax_version", "created", "num_params",
+                          "git_commit" (of the export), "train_git_commit" (of the run),
+                          "jax_version", "created", "num_params",
                           "params": {"a/b/kernel": [[shape], "dtype"], ...}}
     tokenizer/           only when cfg.data.tokenizer is a local Hugging Face directory
                          (copied, so the export does not depend on the training machine)
@@ -83,7 +84,8 @@ def mw_jax_version() -> str:
     return "unknown"
 
 
-def _git_commit() -> str | None:
+def git_commit() -> str | None:
+    """HEAD of the repository this package lives in, or None outside a git checkout."""
     try:
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=pathlib.Path(__file__).resolve().parent,
                            capture_output=True, text=True, timeout=5)
@@ -346,7 +348,8 @@ def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, st
             "dtype": dtype,
             "config_name": cfg.name,
             "mw_jax_version": mw_jax_version(),
-            "git_commit": _git_commit(),
+            "git_commit": git_commit(),
+            "train_git_commit": assets.get("git_commit"),
             "jax_version": jax.__version__,
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "num_params": int(sum(int(np.prod(s)) for s, _ in shapes.values())),
@@ -432,7 +435,8 @@ def load_policy(path: str | os.PathLike, step: int | None = None, *, num_denoise
         norm = parse_norm_stats(assets.get("norm_stats"), cfg.model.proprio_dim)
         manifest = make_manifest(cfg, assets.get("dataset"))
         metadata = {"format": "run", "source_run": str(p), "step": int(step_), "dtype": "float32",
-                    "config_name": cfg.name, "mw_jax_version": mw_jax_version()}
+                    "config_name": cfg.name, "mw_jax_version": mw_jax_version(),
+                    "git_commit": assets.get("git_commit")}
         tokenizer = None
     else:
         if (p / "config.json").exists() and not (p / "metadata.json").exists() and not (p / "params").exists():

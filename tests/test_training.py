@@ -154,3 +154,7 @@ def test_sigkill_between_saves_then_resume(tmp_path):
     for x, y in zip(mk, mf):
         assert (x["loss"], x["grad_norm"]) == (y["loss"], y["grad_norm"]), (x, y)
     assert json.loads((killed / "config.json").read_text())["train"]["steps"] == 30
+    # the run records the commit it trained at, and a loaded run reports it
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
+    if head.returncode == 0:
+        assert ck.load_assets(full)["git_commit"] == head.stdout.strip()
