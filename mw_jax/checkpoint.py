@@ -187,13 +187,18 @@ def load_assets(run_dir: str | pathlib.Path, step: int | None = None) -> dict:
         mngr.close()
 
 
-def latest_step(run_dir: str | pathlib.Path) -> int | None:
-    """The latest complete checkpoint step of ``run_dir``, or None."""
+def saved_steps(run_dir: str | pathlib.Path) -> list[int]:
+    """The complete checkpoint steps of ``run_dir``, ascending ([] if it has none)."""
     if not checkpoint_dir(run_dir).exists():
-        return None
+        return []
     mngr = _read_only_manager(run_dir)
     try:
-        steps = list(mngr.all_steps())
-        return max(steps) if steps else None
+        return sorted(mngr.all_steps())
     finally:
         mngr.close()
+
+
+def latest_step(run_dir: str | pathlib.Path) -> int | None:
+    """The latest complete checkpoint step of ``run_dir``, or None."""
+    steps = saved_steps(run_dir)
+    return steps[-1] if steps else None

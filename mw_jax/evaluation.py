@@ -491,7 +491,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             partial = {"schema_version": RESULTS_SCHEMA_VERSION, "checkpoint": str(policy.source),
                        "protocol": protocol, "tasks_done": list(task_times), "episodes": records,
                        "summary": summarize(records, list(task_times)), "timing": {"per_task_s": task_times}}
-            tmp = out / "results.partial.json.tmp"
+            tmp = out / (PARTIAL_RESULTS + ".tmp")
             tmp.write_text(json.dumps(partial, indent=2) + "\n")
             os.replace(tmp, out / PARTIAL_RESULTS)
     summary = summarize(records, tasks)

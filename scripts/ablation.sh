@@ -48,13 +48,9 @@ for v in $variants; do tail -n 3 $root/$v.train.log; done
 # step unless TRAIN_TIMEOUT stopped one of them between saves)
 step=$($py - $root $variants <<'PYEOF'
 import sys
-from mw_jax.checkpoint import checkpoint_dir
+from mw_jax.checkpoint import saved_steps
 root, variants = sys.argv[1], sys.argv[2:]
-common = None
-for v in variants:
-    d = checkpoint_dir(f"{root}/{v}")
-    steps = {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
-    common = steps if common is None else common & steps
+common = set.intersection(*(set(saved_steps(f"{root}/{v}")) for v in variants))
 if not common:
     sys.exit(f"no checkpoint step saved by all of {variants} under {root}")
 print(max(common))

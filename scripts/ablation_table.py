@@ -1,6 +1,6 @@
 """Table 2 from an ablation root: per-task and average success with binomial standard errors.
 
-    python scripts/ablation_table.py runs/ablation [--paper]
+    python scripts/ablation_table.py runs/ablation
 
 Reads <root>/<variant>/eval/results.json (or results.partial.json when a run was stopped)
 for the variants of scripts/ablation.sh, in Table 2's order. s.e. = sqrt(p (1 - p) / n),
@@ -15,9 +15,12 @@ import math
 import pathlib
 import sys
 
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from mw_jax.config import PAPER_TASKS  # noqa: E402
+
 VARIANTS = [("baseline", "Baseline", 58.0), ("aimg_no_lmotion", "+ AIMG w/o L_mot", 62.0),
             ("aimg", "+ AIMG", 70.0), ("aimg_hrc", "+ AIMG + HRC", 75.3)]
-TASKS = ["pick-place", "disassemble", "stick-pull", "assembly", "shelf-place", "hand-insert"]
+TASKS = PAPER_TASKS
 
 
 def se(p_percent: float, n: int) -> float:
@@ -49,7 +52,7 @@ def main(argv=None) -> int:
             continue
         found += 1
         per = res["summary"]["per_task"]
-        eps = [e for e in res["episodes"]]
+        eps = res["episodes"]
         cells = []
         for t in TASKS:
             if t in per:

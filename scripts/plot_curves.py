@@ -10,20 +10,11 @@ Needs matplotlib (``pip install matplotlib``), which the package itself does not
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 
-
-def read_metrics(path: pathlib.Path) -> list[dict]:
-    rows = []
-    for i, line in enumerate(path.read_text().splitlines(), 1):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as e:
-                raise SystemExit(f"{path}:{i}: not JSON ({e})")
-    return rows
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+from mw_jax.training import read_metrics  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -46,7 +37,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"no */metrics.jsonl under {root}")
     fig, (ax_act, ax_mot) = plt.subplots(1, 2, figsize=(11, 4))
     for run in runs:
-        rows = read_metrics(run / "metrics.jsonl")
+        rows = read_metrics(run)
         steps = [r["step"] for r in rows if "act_loss" in r]
         ax_act.plot(steps, [r["act_loss"] for r in rows if "act_loss" in r], label=run.name)
         mot = [(r["step"], r["motion_loss"]) for r in rows if r.get("motion_loss")]
