@@ -71,6 +71,35 @@ def test_forward_kinematics_matches_mujoco():
         env.close()
 
 
+def test_mjx_kinematics_path_matches_jax_path():
+    """kinematics="mjx" (mjx.kinematics + camlight on the render-only model) gives the same
+    poses as the pure-JAX FK and hence the same mask (one 16x16 frame: ~20 s on 2 cores)."""
+    env = envs.make_env("assembly", 11, image_size=16)
+    try:
+        obs, _ = env.reset()
+        pol = envs.expert_policy("assembly")
+        for _ in range(25):
+            obs, *_ = env.step(pol.get_action(obs))
+        m, d = env.model, env.data
+        state = (d.qpos, d.mocap_pos, d.mocap_quat, m.body_pos, m.body_quat)
+        by_jax = masks.ArmMaskRenderer(m, "corner4", 16, batch_size=1, kinematics="jax")
+        by_mjx = masks.ArmMaskRenderer(m, "corner4", 16, batch_size=1, kinematics="mjx")
+        args = [jnp.asarray(x[None], jnp.float32) for x in state]
+        kj, km = by_jax._kin(*args), by_mjx._kin(*args)
+        for name in ("geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat"):
+            np.testing.assert_allclose(np.asarray(km[name]).reshape(getattr(d, name).shape), getattr(d, name),
+                                       atol=2e-6, err_msg=f"mjx {name} vs MuJoCo")
+            np.testing.assert_allclose(np.asarray(km[name]), np.asarray(kj[name]).reshape(km[name].shape),
+                                       atol=2e-6, err_msg=f"mjx {name} vs pure-JAX FK")
+        a, b = by_jax.render(*state), by_mjx.render(*state)
+    finally:
+        env.close()
+    assert a.any(), "the arm is not in view"
+    np.testing.assert_array_equal(b, a)
+    with pytest.raises(ValueError, match="kinematics"):
+        masks.ArmMaskRenderer(m, "corner4", 16, kinematics="mujoco")
+
+
 def test_arm_bodies_exclude_head():
     env = envs.make_env("pick-place", 0, image_size=16)
     try:
