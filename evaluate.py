@@ -1,7 +1,7 @@
 """Evaluate a MotionWeave export (or training run dir) with the paper's MetaWorld protocol.
 
   python evaluate.py --checkpoint exports/x [--tasks pick-place,assembly] [--episodes 25]
-      [--max-steps 175] [--execute-steps 2] [--video N] [--out DIR] [--workers N]
+      [--max-steps 175] [--execute-steps 2] [--video N] [--out DIR] [--workers N] [--resume]
 
 See docs/EVALUATION.md and mw_jax/evaluation.py. Imports stay inside main(): env worker
 processes are spawned and re-import this file.
@@ -34,6 +34,8 @@ def parse_args(argv=None):
     ap.add_argument("--allow-untrained-tasks", action="store_true",
                     help="allow MetaWorld tasks the policy was not trained on")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the tasks finished in <out>/results.partial.json (same checkpoint, step, protocol)")
     args = ap.parse_args(argv)
     if args.tasks:
         args.tasks = [t for item in args.tasks for t in item.split(",") if t]
@@ -54,7 +56,8 @@ def main(argv=None) -> int:
         evaluate(policy, tasks=args.tasks, episodes=args.episodes, max_steps=args.max_steps,
                  execute_steps=args.execute_steps, workers=args.workers, video=args.video,
                  video_format=args.video_format, out_dir=args.out, seed=args.seed,
-                 allow_untrained=args.allow_untrained_tasks, progress=not args.no_progress)
+                 allow_untrained=args.allow_untrained_tasks, progress=not args.no_progress,
+                 resume=args.resume)
     except ExportError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2

@@ -428,15 +428,51 @@ def default_out_dir(policy) -> pathlib.Path:
     return src / "eval"
 
 
+# protocol keys that may differ between an interrupted run and its resumption
+_RESUME_FREE_KEYS = ("tasks", "seed_lists", "paper_protocol", "workers")
+
+
+def _resumed_tasks(path: pathlib.Path, checkpoint: str, step, protocol: dict) -> tuple[list[dict], dict, list[str]]:
+    """(episode records, {task: seconds}, video paths) of the tasks finished in ``path`` (a
+    results.partial.json), checked against this run; ([], {}, []) if there is none."""
+    from mw_jax.export import ExportError
+
+    if not path.exists():
+        log.warning("resume: no %s; evaluating every task", path)
+        return [], {}, []
+    try:
+        part = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ExportError(f"resume: cannot read {path}: {e}") from e
+    if part.get("checkpoint") != checkpoint or part.get("step") != step:
+        raise ExportError(f"resume: {path} is of checkpoint {part.get('checkpoint')} step {part.get('step')}, "
+                          f"this run evaluates {checkpoint} step {step}")
+    old = part.get("protocol", {})
+    for k in sorted(set(old) | set(protocol)):
+        if k not in _RESUME_FREE_KEYS and old.get(k) != protocol.get(k):
+            raise ExportError(f"resume: {path} has protocol {k}={old.get(k)!r}, this run {k}={protocol.get(k)!r}")
+    done = [t for t in part.get("tasks_done", []) if t in protocol["tasks"]]
+    times = {t: part.get("timing", {}).get("per_task_s", {}).get(t) for t in done}
+    records = [r for r in part.get("episodes", []) if r.get("task") in times]
+    videos = [v for v in part.get("videos", []) if any(pathlib.Path(v).name.startswith(f"{t}_ep") for t in done)]
+    log.warning("resume: %d task(s) already done in %s: %s", len(done), path, ", ".join(done) or "none")
+    return records, times, videos
+
+
 def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None = None,
              max_steps: int | None = None, execute_steps: int | None = None, workers: int | None = None,
              video: int = 0, video_format: str = "gif", out_dir: str | os.PathLike | None = None,
-             seed: int = 0, allow_untrained: bool = False, progress: bool = True, print_table: bool = True) -> dict:
+             seed: int = 0, allow_untrained: bool = False, progress: bool = True, print_table: bool = True,
+             resume: bool = False) -> dict:
     """Run the protocol (module docstring) and write results.json / results.md / videos.
 
     ``policy``: a :class:`mw_jax.export.LoadedPolicy` or a path for ``load_policy``.
     Unset arguments default to the policy config's ``eval`` section (25 / 175 / 2 in the
-    paper's configs) and its trained tasks. Returns the results dict (``results.json``).
+    paper's configs) and its trained tasks. ``resume``: take the tasks already finished in
+    ``out_dir``'s ``results.partial.json`` (same checkpoint, step and protocol, else an
+    :class:`ExportError` naming what differs) and run only the others; every task draws its
+    own noise key, so a resumed run gives the episodes an uninterrupted one would.
+    Returns the results dict (``results.json``).
     """
     from mw_jax.export import ExportError, load_policy
 
@@ -478,8 +514,13 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
     records: list[dict] = []
     videos: list[str] = []
     task_times = {}
+    step = policy.metadata.get("step")
+    if resume:
+        records, task_times, videos = _resumed_tasks(out / PARTIAL_RESULTS, str(policy.source), step, protocol)
     with EnvPool(min(workers, episodes) if workers > 0 else 0) as pool:
         for task in tasks:
+            if task in task_times:
+                continue
             t = time.perf_counter()
             recs, vids = run_task(policy, pool, task, episodes=episodes, max_steps=max_steps,
                                   execute_steps=execute_steps, video=video, video_dir=video_dir,
@@ -489,11 +530,14 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             videos.extend(vids)
             # a run stopped later (timeout, crash) keeps the tasks it finished
             partial = {"schema_version": RESULTS_SCHEMA_VERSION, "checkpoint": str(policy.source),
-                       "protocol": protocol, "tasks_done": list(task_times), "episodes": records,
+                       "step": step, "protocol": protocol, "videos": videos, "tasks_done": list(task_times), "episodes": records,
                        "summary": summarize(records, list(task_times)), "timing": {"per_task_s": task_times}}
             tmp = out / (PARTIAL_RESULTS + ".tmp")
             tmp.write_text(json.dumps(partial, indent=2) + "\n")
             os.replace(tmp, out / PARTIAL_RESULTS)
+    order = {t: k for k, t in enumerate(tasks)}
+    records = sorted((r for r in records if r["task"] in order), key=lambda r: (order[r["task"]], r["episode"]))
+    task_times = {t: task_times[t] for t in tasks}
     summary = summarize(records, tasks)
     meta = policy.metadata
     method = f"{policy.name} (step {meta.get('step')})"

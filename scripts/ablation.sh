@@ -13,6 +13,10 @@
 # TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds) bound each phase to fit a fixed lease: a run
 # stopped by TRAIN_TIMEOUT is evaluated at its last saved checkpoint (the tables name the step);
 # one stopped by EVAL_TIMEOUT keeps the tasks it finished in eval/results.partial.json.
+# DEADLINE=S sizes both phases to end S seconds after the start (after datagen, training gets
+# what is left minus EVAL_RESERVE, default 150 s; evaluation the rest), for one fixed lease.
+# PHASES="eval" evaluates existing runs only, resuming each from its results.partial.json
+# (a second lease finishes what the first one's deadline cut off).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 steps=${1:-3000}; shift || true
@@ -25,24 +29,37 @@ mkdir -p "$root"
 n=$(echo $variants | wc -w)
 cores=$(nproc)
 
+phases=${PHASES:-"data train eval"}
+frac=$(python3 -c "print(round(0.9 / $n, 3))")
 t0=$(date +%s)
-$py -m mw_jax.datagen --config $config data.workers=$(( cores > 2 ? cores - 1 : 1 )) "$@"
+# seconds left before DEADLINE minus $1 (empty when no DEADLINE: no bound)
+left_minus() { [ -n "${DEADLINE:-}" ] && echo $(( DEADLINE - ($(date +%s) - t0) - $1 )) || true; }
+fail=0
+
+if [[ " $phases " == *" data "* ]]; then
+  $py -m mw_jax.datagen --config $config data.workers=$(( cores > 2 ? cores - 1 : 1 )) "$@"
+fi
 t1=$(date +%s)
 echo "datagen: $((t1 - t0)) s"
 
-frac=$(python3 -c "print(round(0.9 / $n, 3))")
-pids=()
-for v in $variants; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${TRAIN_TIMEOUT:-0} $py train.py --config $config:$v --workdir $root/$v \
-    --overwrite --no-progress --no-datagen train.steps=$steps "$@" > $root/$v.train.log 2>&1 &
-  pids+=($!)
-done
-fail=0
-for p in "${pids[@]}"; do wait $p || { rc=$?; [ $rc -eq 124 ] || fail=1; }; done
+if [[ " $phases " == *" train "* ]]; then
+  train_timeout=${TRAIN_TIMEOUT:-$(left_minus ${EVAL_RESERVE:-150})}
+  train_timeout=${train_timeout:-0}
+  [ "$train_timeout" = 0 ] || [ "$train_timeout" -ge 30 ] || { echo "only ${train_timeout}s left for training" >&2; exit 1; }
+  echo "training: timeout ${train_timeout}s (0: none)"
+  pids=()
+  for v in $variants; do
+    XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout $train_timeout $py train.py --config $config:$v --workdir $root/$v \
+      --overwrite --no-progress --no-datagen train.steps=$steps "$@" > $root/$v.train.log 2>&1 &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait $p || { rc=$?; [ $rc -eq 124 ] || fail=1; }; done
+  for v in $variants; do tail -n 3 $root/$v.train.log; done
+  [ $fail -eq 0 ] || { echo "a training run failed; logs in $root/*.train.log" >&2; exit 1; }
+fi
 t2=$(date +%s)
 echo "training ($n variants concurrently, $steps steps each): $((t2 - t1)) s"
-for v in $variants; do tail -n 3 $root/$v.train.log; done
-[ $fail -eq 0 ] || { echo "a training run failed; logs in $root/*.train.log" >&2; exit 1; }
+[[ " $phases " == *" eval "* ]] || exit 0
 
 # every variant is evaluated at the same step: the newest one all runs saved (the last
 # step unless TRAIN_TIMEOUT stopped one of them between saves)
@@ -58,10 +75,16 @@ PYEOF
 )
 echo "evaluating every variant at step $step"
 workers=$(( cores / n > 1 ? cores / n : 1 ))
+eval_timeout=${EVAL_TIMEOUT:-$(left_minus 10)}
+eval_timeout=${eval_timeout:-0}
+[ "$eval_timeout" = 0 ] || [ "$eval_timeout" -ge 20 ] || { echo "only ${eval_timeout}s left for evaluation" >&2; exit 1; }
+echo "evaluation: timeout ${eval_timeout}s (0: none), resuming finished tasks"
 pids=()
 for v in $variants; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout ${EVAL_TIMEOUT:-0} $py evaluate.py --checkpoint $root/$v --step $step --episodes $episodes \
-    --workers $workers --video 1 --no-progress --out $root/$v/eval > $root/$v.eval.log 2>&1 &
+  done_step=$($py -c "import json,sys; print(json.load(open(sys.argv[1]))['source']['step'])" $root/$v/eval/results.json 2>/dev/null || true)
+  if [ "$done_step" = "$step" ]; then echo "$v: evaluated at step $step already"; continue; fi
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout $eval_timeout $py evaluate.py --checkpoint $root/$v --step $step --episodes $episodes \
+    --workers $workers --video 1 --no-progress --resume --out $root/$v/eval >> $root/$v.eval.log 2>&1 &
   pids+=($!)
 done
 for p in "${pids[@]}"; do wait $p || { rc=$?; [ $rc -eq 124 ] || fail=1; }; done  # 124: EVAL_TIMEOUT, partial kept

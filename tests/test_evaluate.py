@@ -195,7 +195,25 @@ def test_interrupted_evaluation_keeps_finished_tasks(tiny_export, tmp_path, monk
     assert [e["task"] for e in part["episodes"]] == ["pick-place"]
     assert part["summary"]["per_task"]["pick-place"]["episodes"] == 1
 
+    # --resume with another protocol is refused, naming the key
     monkeypatch.setattr(evaluation, "run_task", real_run_task)
-    evaluation.evaluate(str(tiny_export), tasks=["pick-place"], episodes=1, max_steps=2, workers=0,
-                        out_dir=out, progress=False, print_table=False)
+    with pytest.raises(export.ExportError, match="max_steps=2, this run max_steps=3"):
+        evaluation.evaluate(str(tiny_export), tasks=["pick-place", "hand-insert"], episodes=1, max_steps=3,
+                            workers=0, out_dir=out, progress=False, print_table=False, resume=True)
+
+    # --resume runs only the unfinished task and gives what an uninterrupted run gives
+    ran = []
+
+    def counting(policy, pool, task, **kw):
+        ran.append(task)
+        return real_run_task(policy, pool, task, **kw)
+
+    monkeypatch.setattr(evaluation, "run_task", counting)
+    resumed = evaluation.evaluate(str(tiny_export), tasks=["pick-place", "hand-insert"], episodes=1, max_steps=2,
+                                  workers=0, out_dir=out, progress=False, print_table=False, resume=True)
+    assert ran == ["hand-insert"]
     assert (out / "results.json").exists() and not (out / evaluation.PARTIAL_RESULTS).exists()
+    whole = evaluation.evaluate(str(tiny_export), tasks=["pick-place", "hand-insert"], episodes=1, max_steps=2,
+                                workers=0, out_dir=tmp_path / "whole", progress=False, print_table=False)
+    assert resumed["episodes"] == whole["episodes"] and resumed["summary"] == whole["summary"]
+    assert list(resumed["timing"]["per_task_s"]) == ["pick-place", "hand-insert"]
