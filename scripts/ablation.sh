@@ -32,8 +32,8 @@ cores=$(nproc)
 phases=${PHASES:-"data train eval"}
 frac=$(python3 -c "print(round(0.9 / $n, 3))")
 t0=$(date +%s)
-# seconds left before DEADLINE minus $1 (empty when no DEADLINE: no bound)
-left_minus() { [ -n "${DEADLINE:-}" ] && echo $(( DEADLINE - ($(date +%s) - t0) - $1 )) || true; }
+# seconds left before DEADLINE minus $1
+left_minus() { echo $(( DEADLINE - ($(date +%s) - t0) - $1 )); }
 fail=0
 
 if [[ " $phases " == *" data "* ]]; then
@@ -43,9 +43,11 @@ t1=$(date +%s)
 echo "datagen: $((t1 - t0)) s"
 
 if [[ " $phases " == *" train "* ]]; then
-  train_timeout=${TRAIN_TIMEOUT:-$(left_minus ${EVAL_RESERVE:-150})}
-  train_timeout=${train_timeout:-0}
-  [ "$train_timeout" = 0 ] || [ "$train_timeout" -ge 30 ] || { echo "only ${train_timeout}s left for training" >&2; exit 1; }
+  if [ -n "${TRAIN_TIMEOUT:-}" ]; then train_timeout=$TRAIN_TIMEOUT
+  elif [ -n "${DEADLINE:-}" ]; then
+    train_timeout=$(left_minus ${EVAL_RESERVE:-150})
+    [ "$train_timeout" -ge 30 ] || { echo "only ${train_timeout}s left for training before DEADLINE" >&2; exit 1; }
+  else train_timeout=0; fi
   echo "training: timeout ${train_timeout}s (0: none)"
   pids=()
   for v in $variants; do
@@ -75,9 +77,11 @@ PYEOF
 )
 echo "evaluating every variant at step $step"
 workers=$(( cores / n > 1 ? cores / n : 1 ))
-eval_timeout=${EVAL_TIMEOUT:-$(left_minus 10)}
-eval_timeout=${eval_timeout:-0}
-[ "$eval_timeout" = 0 ] || [ "$eval_timeout" -ge 20 ] || { echo "only ${eval_timeout}s left for evaluation" >&2; exit 1; }
+if [ -n "${EVAL_TIMEOUT:-}" ]; then eval_timeout=$EVAL_TIMEOUT
+elif [ -n "${DEADLINE:-}" ]; then
+  eval_timeout=$(left_minus 10)
+  [ "$eval_timeout" -ge 20 ] || { echo "only ${eval_timeout}s left for evaluation before DEADLINE" >&2; exit 1; }
+else eval_timeout=0; fi
 echo "evaluation: timeout ${eval_timeout}s (0: none), resuming finished tasks"
 pids=()
 for v in $variants; do
