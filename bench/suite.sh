@@ -221,7 +221,7 @@ for name in ("train_step", "quick_step"):
                 + (f", HFU(XLA) {100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "") + f"; loss {r['loss']:.3f}")
             found = True
         for line in log.read_text().splitlines():
-            if "error:" in line and not line.startswith("BENCH_RESULT"):
+            if "error:" in line and not line.startswith("BENCH_RESULT") and "error (below)" not in line:
                 rows.append(f"| train step | jax | train_step.py | | | | | | | | | | | {line.strip()[:200]} |")
     if not found:
         rows.append(f"| train step | jax | {name} | | | | | | | | | | | {st(name)} |")

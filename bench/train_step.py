@@ -131,7 +131,17 @@ def measure_matmul(n: int, reps: int = 10) -> float:
     return 2.0 * n ** 3 / statistics.median(times)
 
 
+_T0 = time.perf_counter()
+PHASE_TAG = "[train_step child] "
+
+
+def phase(msg: str) -> None:
+    """One progress line on stderr (the parent streams it live and names the last one on a timeout)."""
+    print(f"{PHASE_TAG}{time.perf_counter() - _T0:7.1f}s {msg}", file=sys.stderr, flush=True)
+
+
 def run_child(args) -> dict:
+    phase("importing jax")
     import jax
 
     from mw_jax import sharding as shd
@@ -143,6 +153,7 @@ def run_child(args) -> dict:
     cfg = load_config(args.config, [*args.overrides, f"model.remat={remat}",
                                     f"train.batch_size={args.batch}"])
     device = jax.devices()[0]
+    phase(f"device {device.device_kind} ({device.platform}); building the train step")
     result = {"remat": remat, "config": cfg.name, "batch": args.batch, "device": device.device_kind,
               "platform": device.platform, "num_devices": jax.device_count(), "dtype": cfg.model.dtype}
     policy = MotionWeavePolicy(cfg)
@@ -151,18 +162,25 @@ def run_child(args) -> dict:
     ts = training.make_train_step(policy, cfg, mesh)
     n_params = sum(int(x.size) for x in jax.tree_util.tree_leaves(ts.state_shapes.params))
     result["params"] = n_params
+    phase(f"{n_params / 1e6:.1f}M parameters; initialising the state on device")
 
     t = time.perf_counter()
     state = ts.init(jax.random.PRNGKey(0))  # created sharded on device, never on the host
     jax.block_until_ready(state)
     result["init_s"] = time.perf_counter() - t
+    phase(f"state initialised in {result['init_s']:.1f}s; lowering and compiling the step")
     host_batch = policy.fake_batch(args.batch, seed=0)
     batch = ts.shard(host_batch)
     decoder_tokens = host_batch["tokens"].shape[1] + cfg.model.aimg.num_queries
 
     t = time.perf_counter()
-    compiled = ts.step.lower(state, batch).compile()
+    lowered = ts.step.lower(state, batch)
+    result["lower_s"] = time.perf_counter() - t
+    phase(f"lowered in {result['lower_s']:.1f}s (StableHLO {len(lowered.as_text()) / 1e6:.1f}M chars); compiling")
+    t = time.perf_counter()
+    compiled = lowered.compile()
     result["compile_s"] = time.perf_counter() - t
+    phase(f"compiled in {result['compile_s']:.1f}s; {args.warmup} warm-up + {args.steps} timed steps")
     result["xla_flops"] = _cost_flops(compiled)
     try:
         ma = compiled.memory_analysis()
@@ -183,6 +201,7 @@ def run_child(args) -> dict:
     result["step_s"] = statistics.median(times)
     result["step_s_min"] = min(times)
     result["peak_bytes"] = _peak_bytes(device)
+    phase(f"median step {result['step_s'] * 1e3:.1f} ms; measuring the matmul ceiling")
 
     fl = model_flops_per_sample(cfg, ts.state_shapes.params, decoder_tokens)
     result["model_flops"] = 3.0 * args.batch * sum(fl.values())
@@ -237,20 +256,66 @@ def print_table(results: list[dict], args) -> None:
         r0 = ok[0]
         print(f"matmul bf16 {r0['matmul_n']}^3: {r0['matmul_flops_per_s'] / 1e12:.1f} TFLOP/s (measured); "
               f"model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP (decoder tokens/sample {r0['decoder_tokens']})")
-    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU", "HFU(XLA)", "peak mem", "compile s"]
+    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU", "HFU(XLA)", "peak mem", "init s", "compile s"]
     rows = []
+    errors = []
     for r in results:
         if "error" in r:
-            rows.append([r["remat"], "error: " + r["error"][:60], "", "", "", "", "", ""])
+            rows.append([r["remat"], "error (below)", "", "", "", "", "", "", ""])
+            errors.append(f"remat={r['remat']} error: {r['error']}")
             continue
         rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", f"{r['samples_per_s']:.2f}",
                      f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%",
                      f"{100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "-",
-                     _fmt_bytes(r["peak_bytes"]), f"{r['compile_s']:.1f}"])
+                     _fmt_bytes(r["peak_bytes"]), f"{r.get('init_s', float('nan')):.1f}", f"{r['compile_s']:.1f}"])
     widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
     print("  ".join(c.ljust(w) for c, w in zip(cols, widths)))
     for row in rows:
         print("  ".join(str(x).ljust(w) for x, w in zip(row, widths)))
+    for e in errors:
+        print(e)
+
+
+class ChildRun:
+    def __init__(self):
+        self.returncode = None  # None: killed at the timeout
+        self.stdout = ""
+        self.stderr = ""
+        self.last_phase = ""
+
+
+def run_streaming(cmd: list[str], timeout: float, env: dict) -> ChildRun:
+    """Run a child, echoing its stderr live (so a cut-off run still shows how far it got);
+    kill it after ``timeout`` seconds (``returncode`` None, ``last_phase`` its last progress line)."""
+    import threading
+
+    out = ChildRun()
+    err_lines: list[str] = []
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+    def pump_stderr():
+        for line in proc.stderr:
+            sys.stderr.write(line)
+            sys.stderr.flush()
+            err_lines.append(line)
+            if line.startswith(PHASE_TAG):
+                out.last_phase = line[len(PHASE_TAG):].strip()
+
+    stdout_chunks: list[str] = []
+    readers = [threading.Thread(target=pump_stderr, daemon=True),
+               threading.Thread(target=lambda: stdout_chunks.append(proc.stdout.read()), daemon=True)]
+    for r in readers:
+        r.start()
+    try:
+        out.returncode = proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    for r in readers:
+        r.join(timeout=10)
+    out.stdout = "".join(stdout_chunks)
+    out.stderr = "".join(err_lines[-200:])
+    return out
 
 
 def main(argv=None) -> int:
@@ -264,13 +329,11 @@ def main(argv=None) -> int:
                "--remat", remat, "--steps", str(args.steps), "--warmup", str(args.warmup),
                *(["--matmul", str(args.matmul)] if args.matmul else []), *args.overrides]
         print(f"== remat={remat}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
-        try:
-            proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout,
-                                  env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
-        except subprocess.TimeoutExpired:
-            results.append({"remat": remat, "error": f"timeout after {args.timeout} s"})
+        proc = run_streaming(cmd, args.timeout, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+        if proc.returncode is None:
+            last = proc.last_phase or "before its first progress line"
+            results.append({"remat": remat, "error": f"timeout after {args.timeout} s, at: {last}"})
             continue
-        sys.stderr.write(proc.stderr[-4000:])
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_TAG)]
         if proc.returncode != 0 or not lines:
             err = proc.stderr.strip().splitlines()

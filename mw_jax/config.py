@@ -136,6 +136,9 @@ class ModelConfig:
 
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
     remat: str = "none"  # "none" | "full" | "dots" (rematerialisation policy of blocks)
+    # run each tower's blocks under nn.scan (one compiled block per tower; stacked params,
+    # mw_jax.scan) instead of an unrolled loop
+    scan_layers: bool = False
 
     @property
     def num_visual_tokens(self) -> int:

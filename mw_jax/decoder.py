@@ -15,6 +15,8 @@ Parameter tree (names follow transformers):
   cfg.with_lm_head), layers_<i>/{input_layernorm, post_attention_layernorm}/scale (D,),
   layers_<i>/self_attn/{q_proj (D, Hq*hd) +bias, k_proj, v_proj (D, Hkv*hd) +bias,
   o_proj (Hq*hd, D)}, layers_<i>/mlp/{gate_proj, up_proj (D, F), down_proj (F, D)}.
+With ``scan=True`` (``model.scan_layers``) the blocks run under ``nn.scan`` and their
+params are one ``layers/...`` subtree with a leading layer axis (mw_jax/scan.py converts).
 """
 
 from __future__ import annotations
@@ -106,13 +108,19 @@ class Qwen2Decoder(nn.Module):
     cfg: DecoderConfig
     dtype: Any = jnp.float32
     remat: str = "none"
+    scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at layers/... with a layer axis
 
     def setup(self):
         c = self.cfg
         self.embed_tokens = nn.Embed(c.vocab_size, c.hidden_size, dtype=self.dtype, param_dtype=jnp.float32,
                                      embedding_init=nn.initializers.normal(INIT_STD))
-        block = remat_block(Qwen2Block, self.remat)
-        self.layers = [block(c, self.dtype) for _ in range(c.num_layers)]
+        if self.scan:
+            from mw_jax.scan import scanned_blocks
+
+            self.layers = scanned_blocks(Qwen2Block, self.remat, c.num_layers, 3)(c, self.dtype)
+        else:
+            block = remat_block(Qwen2Block, self.remat)
+            self.layers = [block(c, self.dtype) for _ in range(c.num_layers)]
         self.norm = RMSNorm(c.rms_norm_eps)
         if c.with_lm_head and not c.tie_word_embeddings:
             self.lm_head = nn.Dense(c.vocab_size, use_bias=False, dtype=self.dtype, param_dtype=jnp.float32,
@@ -137,8 +145,11 @@ class Qwen2Decoder(nn.Module):
         mask = (causal[None] & keys)[:, None]  # (B, 1, L, L)
         cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
         x = inputs_embeds.astype(self.dtype)
-        for layer in self.layers:
-            x = constrain(layer(x, mask, cos, sin), ("batch", "seq", "embed"))
+        if self.scan:
+            x, _ = self.layers(x, mask, cos, sin)
+        else:
+            for layer in self.layers:
+                x = constrain(layer(x, mask, cos, sin), ("batch", "seq", "embed"))
         x = self.norm(x)
         if self.is_initializing():  # create every param when initialised through __call__ alone
             self.embed_tokens(jnp.zeros((1, 1), jnp.int32))

@@ -75,6 +75,7 @@ class ActionDiT(nn.Module):
     horizon: int
     dtype: Any = jnp.float32
     remat: str = "none"
+    scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at blocks/... with a layer axis
 
     @nn.compact
     def __call__(self, x_tau, tau, context, P):
@@ -97,16 +98,22 @@ class ActionDiT(nn.Module):
         elif c_.condition == "add":
             x = x + ctx.reshape(B, -1, H, W).sum(axis=1)  # [A'; M] both add per horizon
 
-        block = DiTBlock
-        if self.remat != "none":
-            policy = (jax.checkpoint_policies.dots_with_no_batch_dims_saveable
-                      if self.remat == "dots" else None)
-            block = nn.remat(DiTBlock, policy=policy)
         cross_ctx = ctx.astype(self.dtype) if c_.condition == "cross" else None
-        for i in range(c_.depth):
-            x = block(W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype,
-                      name=f"block_{i}")(x, c, cross_ctx)
-            x = constrain(x, ("batch", "seq", "embed"))
+        block_args = (W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype)
+        if self.scan:
+            from mw_jax.scan import scanned_blocks
+
+            blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, 2)(*block_args, name="blocks")
+            x, _ = blocks(x, c, cross_ctx)
+        else:
+            block = DiTBlock
+            if self.remat != "none":
+                policy = (jax.checkpoint_policies.dots_with_no_batch_dims_saveable
+                          if self.remat == "dots" else None)
+                block = nn.remat(DiTBlock, policy=policy)
+            for i in range(c_.depth):
+                x = block(*block_args, name=f"block_{i}")(x, c, cross_ctx)
+                x = constrain(x, ("batch", "seq", "embed"))
 
         x = x[:, -H:]
         shift, scale = jnp.split(

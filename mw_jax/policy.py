@@ -69,7 +69,7 @@ class MotionWeave(nn.Module):
             self.hrc = HRC(c.hrc, dtype)
         elif c.use_aimg:
             self.m_to_context = nn.Dense(c.decoder.hidden_size, dtype=dtype)
-        self.dit = ActionDiT(c.dit, c.action_dim, c.action_horizon, dtype, c.remat)
+        self.dit = ActionDiT(c.dit, c.action_dim, c.action_horizon, dtype, c.remat, c.scan_layers)
 
     def encode(self, obs):
         """obs -> (context (B, N_c, D), P (B, d_p), attention logits (B, H_q, N_v) or None)."""

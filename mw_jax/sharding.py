@@ -16,7 +16,9 @@ Tactics:
 * :func:`replicate` - a full copy on every device.
 * :func:`fsdp` - arrays of at least ``min_size`` elements are split along their largest
   dimension divisible by the ``fsdp`` axis size (ties: the later dimension); smaller
-  arrays, scalars and arrays with no divisible dimension are replicated.
+  arrays, scalars and arrays with no divisible dimension are replicated. In a scanned
+  layer stack (``.../layers/...``, ``.../blocks/...``: :mod:`mw_jax.scan`) the leading
+  layer axis is never split and ``min_size`` counts one layer.
 
 Activations are constrained by logical axis names (:data:`LOGICAL_AXES`):
 ``constrain(x, ("batch", None, None))``. It is a no-op outside :func:`activation_mesh`,
@@ -52,6 +54,10 @@ LOGICAL_AXES: dict[str, Any] = {
     "mlp": None,
     "vocab": None,
 }
+
+# A leaf of a scanned layer stack (mw_jax.scan): its first axis is the layer axis, which
+# is never split (each scan iteration reads one layer); the tactics place the rest.
+STACKED_NAME = re.compile(r"(^|/)(layers|blocks)/")
 
 # Arrays smaller than this (elements) stay replicated: gathering them costs more in
 # latency than their memory is worth. 2**18 float32 = 1 MiB.
@@ -181,11 +187,12 @@ def fsdp(axis: str = "fsdp", min_size: int = DEFAULT_MIN_SHARD_SIZE) -> Tactic:
 
     def tactic(name: str, shape: tuple[int, ...], mesh: Mesh) -> P:
         n = mesh.shape[axis]
-        if n == 1 or int(np.prod(shape, dtype=np.int64)) < min_size:
+        lead = 1 if STACKED_NAME.search(name) else 0  # the layer axis stays whole
+        if n == 1 or int(np.prod(shape[lead:], dtype=np.int64)) < min_size:
             return P()
         # largest first; among equal sizes the later dimension (stable sort, reversed)
         for i in np.argsort(shape, kind="stable")[::-1]:
-            if shape[i] % n == 0:
+            if i >= lead and shape[i] % n == 0:
                 spec = [None] * len(shape)
                 spec[i] = axis
                 return P(*spec)

@@ -22,6 +22,8 @@ Parameter tree (names follow transformers so that weight conversion is a rename)
   layers_<i>/attention/{q_proj,k_proj,v_proj,projection_layer}/{kernel (C,C), bias (C,)},
   layers_<i>/attention/{q_norm,k_norm}/scale (C,)  (only with use_qk_norm),
   layers_<i>/{lambda_1, lambda_2} (C,), layers_<i>/mlp/{fc1 (C,F), fc2 (F,C)}.
+With ``scan=True`` (``model.scan_layers``) the blocks run under ``nn.scan`` and their
+params are one ``layers/...`` subtree with a leading layer axis (mw_jax/scan.py converts).
 """
 
 from __future__ import annotations
@@ -158,6 +160,7 @@ class InternViT(nn.Module):
     cfg: VisionConfig
     dtype: Any = jnp.float32
     remat: str = "none"
+    scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at layers/... with a layer axis
 
     def setup(self):
         c, p, g = self.cfg.hidden_size, self.cfg.patch_size, self.cfg.grid
@@ -167,8 +170,13 @@ class InternViT(nn.Module):
         self.cls_token = self.param("cls_token", nn.initializers.normal(INIT_STD), (1, 1, c), jnp.float32)
         self.position_embedding = self.param("position_embedding", nn.initializers.normal(INIT_STD),
                                              (1, 1 + g * g, c), jnp.float32)
-        block = remat_block(VisionBlock, self.remat)
-        self.layers = [block(self.cfg, self.dtype) for _ in range(self.cfg.num_layers)]
+        if self.scan:
+            from mw_jax.scan import scanned_blocks
+
+            self.layers = scanned_blocks(VisionBlock, self.remat, self.cfg.num_layers, 0)(self.cfg, self.dtype)
+        else:
+            block = remat_block(VisionBlock, self.remat)
+            self.layers = [block(self.cfg, self.dtype) for _ in range(self.cfg.num_layers)]
 
     def __call__(self, pixel_values):
         s = self.cfg.image_size
@@ -179,6 +187,9 @@ class InternViT(nn.Module):
         x = x.reshape(b, -1, x.shape[-1])
         cls = jnp.broadcast_to(self.cls_token.astype(self.dtype), (b, 1, x.shape[-1]))
         x = jnp.concatenate([cls, x], axis=1) + self.position_embedding.astype(self.dtype)
+        if self.scan:
+            x, _ = self.layers(x)
+            return x
         for layer in self.layers:
             x = constrain(layer(x), ("batch", "seq", "embed"))
         return x

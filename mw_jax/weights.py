@@ -866,7 +866,8 @@ def export_internvl(params, cfg, out_dir, dtype=None, max_shard_bytes: int | Non
 
     Args:
       params: VLM params ({"params": {...}}, the inner dict, a policy tree with "vlm", or
-        {"vision", "projector", "decoder"}); action_queries are ignored.
+        {"vision", "projector", "decoder"}), unrolled or scanned (``model.scan_layers``);
+        action_queries are ignored.
       cfg: Config or ModelConfig describing ``params``.
       out_dir: created if needed; gets config.json and model.safetensors (or shards
         model-0000i-of-0000n.safetensors + model.safetensors.index.json).
@@ -879,7 +880,9 @@ def export_internvl(params, cfg, out_dir, dtype=None, max_shard_bytes: int | Non
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if get is None:
-        tree = _strip(params)
+        from mw_jax.scan import unstack_layers  # a scanned policy's stacks -> layers_<i>
+
+        tree = unstack_layers(_strip(params))
         _check_tree({k: tree[k] for k in ("vision", "projector", "decoder")}, expected_param_shapes(m))
         get = lambda path: _get_path(tree, path)  # noqa: E731
     plan = hf_tensor_plan(m, "hf_disk")
@@ -916,8 +919,9 @@ def merge_into_policy(policy_params, vlm_params):
     """Put converted vision/projector/decoder params into policy params['vlm'].
 
     policy_params: {"params": {"vlm": {...}, ...}} or {"vlm": {...}, ...}. vlm_params: the
-    load_internvl params (or any tree with those three subtrees). action_queries and all
-    non-VLM params are kept. Every leaf must match the policy's shape (error lists the
+    load_internvl params (or any tree with those three subtrees); when the policy scans its
+    towers (``model.scan_layers``) the converted ``layers_<i>`` are stacked to its layout
+    (:func:`mw_jax.scan.stack_layers`). action_queries and all non-VLM params are kept. Every leaf must match the policy's shape (error lists the
     differences); a converted ``decoder/lm_head`` the policy does not have is dropped.
     Converted leaves become numpy arrays of the policy leaf's dtype (host memory; place or
     shard them yourself). Returns a new tree.
@@ -929,6 +933,10 @@ def merge_into_policy(policy_params, vlm_params):
         raise WeightLoadError("policy params have no 'vlm' subtree")
     src = _strip(vlm_params)
     old_vlm = inner["vlm"]
+    if any("layers" in (old_vlm.get(p) or {}) for p in ("vision", "decoder")):
+        from mw_jax.scan import stack_layers  # the policy scans its towers (model.scan_layers)
+
+        src = stack_layers(src)
     new_vlm = dict(old_vlm)
     errs = []
 

@@ -284,6 +284,22 @@ def test_expected_shapes_match_init_and_merge_into_policy():
         merge_into_policy(policy, {"params": bad})
 
 
+def test_scanned_policy_layout_merge_and_export(tmp_path):
+    """A policy with model.scan_layers gets the converted layers_<i> stacked into its
+    layers/ subtrees, and exporting its stacked params writes the unrolled checkpoint."""
+    from mw_jax.scan import stack_layers
+
+    cfg, _, variables = _tiny_flax(tie=False)
+    vlm_ref = {k: variables["params"][k] for k in ("vision", "projector", "decoder")}
+    stacked = stack_layers(vlm_ref)
+    policy = {"params": {"vlm": dict(jax.tree.map(np.zeros_like, stacked), action_queries=np.zeros((4, 1)))}}
+    merged = merge_into_policy(policy, variables)
+    jax.tree.map(np.testing.assert_array_equal, {k: merged["params"]["vlm"][k] for k in vlm_ref}, stacked)
+    out = export_internvl({"params": merged["params"]["vlm"]}, cfg, tmp_path / "scanned_export")
+    _, back = load_internvl(out, use_cache=False, base=cfg)
+    jax.tree.map(np.testing.assert_array_equal, back, vlm_ref)
+
+
 def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path):
     """train.py --init-from: the VLM starts from the converted weights (lr 0 keeps them),
     the heads start fresh, and the checkpoint's tokenizer setting is adopted."""

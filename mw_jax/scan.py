@@ -1,0 +1,105 @@
+"""Scanned layer stacks: one compiled block body for a tower of identical blocks.
+
+With ``model.scan_layers`` the ViT, decoder and DiT towers run their blocks under
+``nn.scan`` instead of a Python loop, so XLA compiles one block per tower instead of
+``num_layers`` copies. For the full config this is what keeps compile time bounded (the
+unrolled 24 + 28 + 12-block train step did not finish compiling in 470 s on an H100).
+
+Parameter layout. Unrolled: ``<tower>/layers_<i>/<block params>`` (``block_<i>`` in the
+DiT). Scanned: ``<tower>/layers/<block params>`` (``blocks`` in the DiT), every leaf with a
+leading layer axis of length ``num_layers``. The torch converter (``mw_jax.weights``)
+speaks the unrolled layout; :func:`stack_layers` / :func:`unstack_layers` convert between
+the two, and :data:`STACKED_NAME` tells the sharding rules which leaves carry the layer
+axis (it is never split: each scan iteration reads one layer).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import numpy as np
+
+from mw_jax.sharding import STACKED_NAME, constrain  # noqa: F401 - STACKED_NAME re-exported
+
+# scanned stacks and the unrolled prefix each one replaces
+STACKS = {"layers": "layers_", "blocks": "block_"}
+
+
+def _remat(cls, remat: str):
+    if remat == "none":
+        return cls
+    if remat == "full":
+        return nn.remat(cls, prevent_cse=False)
+    if remat == "dots":
+        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable, prevent_cse=False)
+    raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
+
+
+def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
+    """``nn.scan`` over ``length`` stacked copies of ``block_cls``.
+
+    ``block_cls.__call__(x, *rest) -> x`` becomes ``module(x, *rest) -> (x, None)``: ``x``
+    (B, L, D) is the carry (constrained to ``("batch", "seq", "embed")`` after each block,
+    as the unrolled loops do), the ``num_broadcast`` other arguments are the same for every
+    layer. Parameters get a leading axis of size ``length``; each layer draws its own init
+    RNG. ``remat`` wraps the block body ("none" | "full" | "dots").
+    """
+
+    class Step(block_cls):
+        @nn.compact
+        def __call__(self, x, *rest):
+            y = block_cls.__call__(self, x, *rest)
+            return constrain(y, ("batch", "seq", "embed")), None
+
+    Step.__name__ = Step.__qualname__ = f"Scanned{block_cls.__name__}"
+    return nn.scan(_remat(Step, remat), variable_axes={"params": 0}, split_rngs={"params": True},
+                   in_axes=(nn.broadcast,) * num_broadcast, length=length)
+
+
+def _layer_index(key: str, prefix: str) -> int | None:
+    if key.startswith(prefix) and key[len(prefix):].isdigit():
+        return int(key[len(prefix):])
+    return None
+
+
+def stack_layers(tree: Any) -> Any:
+    """Unrolled -> scanned layout: every dict holding ``layers_0..N-1`` (or ``block_0..``)
+    gets one ``layers`` (``blocks``) entry whose leaves are stacked along a new axis 0.
+    Works on nested dicts of numpy or jax arrays (params, or anything shaped like them)."""
+    if not isinstance(tree, dict):
+        return tree
+    out = {}
+    for stack, prefix in STACKS.items():
+        idx = {k: _layer_index(k, prefix) for k in tree}
+        layers = sorted((i, k) for k, i in idx.items() if i is not None)
+        if not layers:
+            continue
+        if [i for i, _ in layers] != list(range(len(layers))):
+            raise ValueError(f"{prefix}<i> keys are not 0..{len(layers) - 1}: {[k for _, k in layers]}")
+        if stack in tree:
+            raise ValueError(f"both {stack!r} and {prefix}<i> keys present")
+        parts = [tree[k] for _, k in layers]
+        xp = np if all(isinstance(x, np.ndarray) for x in jax.tree_util.tree_leaves(parts)) else jax.numpy
+        out[stack] = jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *parts)
+    for k, v in tree.items():
+        if not any(_layer_index(k, p) is not None for p in STACKS.values()):
+            out[k] = stack_layers(v)
+    return out
+
+
+def unstack_layers(tree: Any) -> Any:
+    """Scanned -> unrolled layout (the inverse of :func:`stack_layers`)."""
+    if not isinstance(tree, dict):
+        return tree
+    out = {}
+    for k, v in tree.items():
+        if k in STACKS and isinstance(v, dict):
+            leaves = jax.tree_util.tree_leaves(v)
+            n = int(leaves[0].shape[0]) if leaves else 0
+            for i in range(n):
+                out[f"{STACKS[k]}{i}"] = jax.tree_util.tree_map(lambda a, i=i: a[i], v)
+        else:
+            out[k] = unstack_layers(v)
+    return out

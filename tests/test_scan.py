@@ -1,0 +1,97 @@
+"""model.scan_layers: scanned towers (nn.scan) compute what the unrolled ones compute, their
+stacked params shard without splitting the layer axis, and the layouts convert both ways."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from mw_jax import scan, training
+from mw_jax import sharding as shd
+from mw_jax.config import load_config
+from mw_jax.policy import MotionWeavePolicy
+
+FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
+RULES = shd.fsdp_rules(min_size=256)
+
+
+def _pair(*overrides):
+    # lr 1e-5 as in test_sharding: Adam's first step is ~lr * sign(g), so a larger rate
+    # turns float noise in near-zero gradients into parameter differences
+    cu = load_config("tiny", ["train.learning_rate=1e-5", *overrides])
+    cs = load_config("tiny", ["train.learning_rate=1e-5", "model.scan_layers=true", *overrides])
+    return MotionWeavePolicy(cu), MotionWeavePolicy(cs)
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+
+
+def test_stack_and_unstack_layers():
+    tree = {"vision": {"layers_1": {"w": np.ones((2, 3))}, "layers_0": {"w": np.zeros((2, 3))}, "emb": np.ones(4)},
+            "dit": {"block_0": {"b": np.arange(2.0)}, "block_1": {"b": np.arange(2.0) + 5}, "out": np.ones(1)}}
+    st = scan.stack_layers(tree)
+    assert st["vision"]["layers"]["w"].shape == (2, 2, 3) and np.all(st["vision"]["layers"]["w"][1] == 1)
+    assert st["dit"]["blocks"]["b"].tolist() == [[0, 1], [5, 6]] and "block_0" not in st["dit"]
+    assert st["vision"]["emb"].shape == (4,)
+    back = scan.unstack_layers(st)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, back, tree)
+    with pytest.raises(ValueError, match="not 0..1"):
+        scan.stack_layers({"layers_0": {"w": np.ones(1)}, "layers_2": {"w": np.ones(1)}})
+
+
+def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
+    pu, ps = _pair()
+    su = jax.eval_shape(pu.init, jax.random.PRNGKey(0))
+    ss = jax.eval_shape(ps.init, jax.random.PRNGKey(0))
+    m = ps.cfg.model
+    assert ss["vlm"]["vision"]["layers"]["mlp"]["fc1"]["kernel"].shape[0] == m.vision.num_layers
+    assert ss["vlm"]["decoder"]["layers"]["mlp"]["up_proj"]["kernel"].shape[0] == m.decoder.num_layers
+    assert jax.tree_util.tree_leaves(ss["dit"]["blocks"])[0].shape[0] == m.dit.depth
+    as_shapes = lambda t: jax.tree_util.tree_map(lambda x: tuple(x.shape), t)  # noqa: E731
+    assert as_shapes(ss) == as_shapes(scan.stack_layers(jax.tree_util.tree_map(
+        lambda x: np.zeros(x.shape, x.dtype), su)))
+
+
+@pytest.mark.parametrize("remat", ["full"])  # the full config's policy (none: the same code path without nn.remat)
+def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
+    """One AdamW step of the scanned model on a 2x4 mesh == the unrolled model's on 1 device
+    (fp32, <= 1e-5), from the same parameters; the layer axis of every stacked leaf is whole."""
+    pu, ps = _pair(f"model.remat={remat}")
+    batch = pu.fake_batch(pu.cfg.train.batch_size, seed=0)
+    ts_u = training.make_train_step(pu, pu.cfg, shd.make_mesh(1, 1, jax.devices()[:1]), RULES, FAST_CPU_COMPILE)
+    mesh = shd.make_mesh(2, 4)
+    ts_s = training.make_train_step(ps, ps.cfg, mesh, RULES, FAST_CPU_COMPILE)
+    params_u = _host(pu.init(jax.random.PRNGKey(0)))
+    rng = jax.random.PRNGKey(1)
+    state_u, met_u = ts_u.step(ts_u.init_from_params(params_u, rng), ts_u.shard(batch))
+    state_s, met_s = ts_s.step(ts_s.init_from_params(scan.stack_layers(params_u), rng), ts_s.shard(batch))
+    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
+        assert abs(float(met_u[k]) - float(met_s[k])) <= 1e-5, k
+    # the gradients themselves, leaf by leaf
+    loss_u = lambda p: pu.compute_loss(p, batch, rng)[0]  # noqa: E731
+    loss_s = lambda p: ps.compute_loss(p, batch, rng)[0]  # noqa: E731
+    g_u = scan.stack_layers(_host(jax.jit(jax.grad(loss_u))(params_u)))
+    g_s = _host(jax.jit(jax.grad(loss_s))(scan.stack_layers(params_u)))
+    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-7), g_u, g_s)
+    want = scan.stack_layers(_host(state_u.params))
+    got = _host(state_s.params)
+    diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), want, got)
+    assert max(jax.tree_util.tree_leaves(diff)) <= 1e-5
+
+    stacked = [(shd.path_name(p), x) for p, x in jax.tree_util.tree_flatten_with_path(state_s.params)[0]
+               if shd.STACKED_NAME.search(shd.path_name(p))]
+    assert len(stacked) > 20
+    assert all(x.sharding.spec == P() or x.sharding.spec[0] is None for _, x in stacked)
+    assert sum(any(a is not None for a in x.sharding.spec) for _, x in stacked) > 10  # the rest is FSDP
+
+
+def test_scanned_policy_samples_what_the_unrolled_one_samples():
+    pu, ps = _pair()
+    params_u = _host(pu.init(jax.random.PRNGKey(0)))
+    obs = pu.fake_batch(2, seed=3)
+    iu = jax.jit(pu.infer)(params_u, obs, jax.random.PRNGKey(5))
+    is_ = jax.jit(ps.infer)(scan.stack_layers(params_u), obs, jax.random.PRNGKey(5))
+    np.testing.assert_allclose(np.asarray(is_["actions"]), np.asarray(iu["actions"]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(is_["attention"]), np.asarray(iu["attention"]), atol=1e-6)
