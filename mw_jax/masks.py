@@ -458,7 +458,6 @@ class ArmMaskRenderer:
         import jax
         import jax.numpy as jnp
         import mujoco
-        from mujoco import mjx
 
         self.camera = camera
         self.resolution = int(resolution)
@@ -521,6 +520,10 @@ class ArmMaskRenderer:
         tri_arm = (jnp.asarray(packed["arm"][0]), jnp.asarray(packed["arm"][1]))
         tri_other = (jnp.asarray(packed["other"][0]), jnp.asarray(packed["other"][1]))
         if kinematics == "mjx":
+            # imported only here: mujoco.mjx pulls in trimesh (for mesh collisions), which the
+            # pure-JAX path does not need (the GPU image has no trimesh)
+            from mujoco import mjx
+
             mx = mjx.put_model(m)
             dx0 = mjx.make_data(mx)
 

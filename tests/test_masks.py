@@ -100,6 +100,25 @@ def test_mjx_kinematics_path_matches_jax_path():
         masks.ArmMaskRenderer(m, "corner4", 16, kinematics="mujoco")
 
 
+def test_jax_kinematics_path_needs_no_mjx():
+    """The default renderer never imports mujoco.mjx (whose trimesh import is missing on the
+    GPU image): with trimesh made unimportable it still renders."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['trimesh'] = None\n"
+            "from mw_jax import masks\n"
+            "r = masks.renderer_for_task('pick-place', resolution=8, batch_size=1)\n"
+            "m = r.render(r.model.qpos0)\n"
+            "assert m.shape == (1, 8, 8), m.shape\n"
+            "assert 'mujoco.mjx' not in sys.modules\n"
+            "print('ok')\n")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env,
+                       cwd=str(__import__("pathlib").Path(__file__).resolve().parent.parent))
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
+
+
 def test_arm_bodies_exclude_head():
     env = envs.make_env("pick-place", 0, image_size=16)
     try:
