@@ -11,7 +11,9 @@
 # essential parts after it, so a slow compile cannot starve them. Knobs (env):
 #   SUITE_BUDGET=520        whole-suite deadline in seconds
 #   SUITE_CONFIG=full       mw_jax config for every part
-#   SUITE_REMAT=full        remat policy of the mw_jax train step (full = the peer's checkpointing)
+#   SUITE_REMAT=full,dots   remat policies of the mw_jax train step, one child each, in order
+#                           (full = the peer's checkpointing; a child cut off by the cap loses
+#                           only itself: each child's result is logged as it finishes)
 #   SUITE_TRAIN_STEP_ARGS   arguments for bench/train_step.py when it exists (default: none)
 #   SUITE_TRAIN_CAP=210     seconds for the train_step part (all its remat children)
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
@@ -33,7 +35,8 @@ OUTDIR=${OUT:-$(mktemp -d /tmp/mw_bench.XXXXXX)}
 mkdir -p "$OUTDIR"
 BUDGET=${SUITE_BUDGET:-520}
 CONFIG=${SUITE_CONFIG:-full}
-REMAT=${SUITE_REMAT:-full}
+REMAT=${SUITE_REMAT:-full,dots}
+REMAT1=${REMAT%%,*}  # the first policy, for the single-policy fallbacks
 COMPILE=${SUITE_COMPILE:-auto}
 export SUITE_BATCH=${SUITE_BATCH:-16}
 LAT_BATCH=${SUITE_LAT_BATCH:-1,25}
@@ -87,14 +90,14 @@ if [ -f bench/train_step.py ]; then
   if [ -n "${SUITE_TRAIN_STEP_ARGS:-}" ]; then
     read -r -a TS_ARGS <<< "$SUITE_TRAIN_STEP_ARGS"
   else
-    TS_ARGS=(--config "$CONFIG" --remat "$REMAT" --batch "$SUITE_BATCH" --steps 10 --timeout 200)
+    TS_ARGS=(--config "$CONFIG" --remat "$REMAT" --batch "$SUITE_BATCH" --steps 10 --timeout 150)
   fi
   run_part train_step "${SUITE_TRAIN_CAP:-210}" 235 "$PY" bench/train_step.py "${TS_ARGS[@]}"
-  if ! grep -q $'^train_step\t0\t' "$STATUS"; then
-    run_part quick_step 180 235 "$PY" bench/quick_step.py --remat "$REMAT" --batch "$SUITE_BATCH" --config "$CONFIG"
+  if ! grep -q '^BENCH_RESULT ' "$OUTDIR/train_step.log" 2>/dev/null; then  # no policy measured
+    run_part quick_step 180 235 "$PY" bench/quick_step.py --remat "$REMAT1" --batch "$SUITE_BATCH" --config "$CONFIG"
   fi
 else
-  run_part quick_step 210 235 "$PY" bench/quick_step.py --remat "$REMAT" --batch "$SUITE_BATCH" --config "$CONFIG"
+  run_part quick_step 210 235 "$PY" bench/quick_step.py --remat "$REMAT1" --batch "$SUITE_BATCH" --config "$CONFIG"
 fi
 
 run_part peer_train 100 175 "$PY" bench/peer_torch.py --config "$CONFIG" --mode train --batch "$SUITE_BATCH" \
