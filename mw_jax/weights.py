@@ -681,7 +681,9 @@ def load_internvl(path, cfg_overrides=None, dtype=jnp.float32, allow_pickle: boo
     Returns:
       (cfg, params): cfg a mw_jax Config whose model.vision/projector/decoder and
       image_token_id come from config.json; params {"vision", "projector", "decoder"} of
-      numpy arrays (``dtype``) shaped like ``VLM(cfg.model, ...).init(...)["params"]``.
+      numpy arrays (``dtype``) shaped like ``VLM(cfg.model, ...).init(...)["params"]`` in
+      the unrolled layout (``layers_<i>``); for ``model.scan_layers`` configs,
+      :func:`merge_into_policy` stacks them (or :func:`mw_jax.scan.stack_layers`).
 
     Raises:
       WeightLoadError listing missing keys, unexpected keys and shape mismatches; naming a
