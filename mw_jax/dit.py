@@ -21,12 +21,12 @@ import math
 from typing import Any
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 from mw_jax.attention import MultiHeadAttention
 from mw_jax.config import DiTConfig
 from mw_jax.sharding import constrain
+from mw_jax.vision import remat_block
 
 
 def timestep_sinusoid(tau, dim: int = 256, scale: float = 1000.0):
@@ -106,11 +106,7 @@ class ActionDiT(nn.Module):
             blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, 2)(*block_args, name="blocks")
             x, _ = blocks(x, c, cross_ctx)
         else:
-            block = DiTBlock
-            if self.remat != "none":
-                policy = (jax.checkpoint_policies.dots_with_no_batch_dims_saveable
-                          if self.remat == "dots" else None)
-                block = nn.remat(DiTBlock, policy=policy)
+            block = remat_block(DiTBlock, self.remat)
             for i in range(c_.depth):
                 x = block(*block_args, name=f"block_{i}")(x, c, cross_ctx)
                 x = constrain(x, ("batch", "seq", "embed"))

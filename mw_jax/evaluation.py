@@ -530,8 +530,9 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             videos.extend(vids)
             # a run stopped later (timeout, crash) keeps the tasks it finished
             partial = {"schema_version": RESULTS_SCHEMA_VERSION, "checkpoint": str(policy.source),
-                       "step": step, "protocol": protocol, "videos": videos, "tasks_done": list(task_times), "episodes": records,
-                       "summary": summarize(records, list(task_times)), "timing": {"per_task_s": task_times}}
+                       "step": step, "protocol": protocol, "videos": videos, "tasks_done": list(task_times),
+                       "episodes": records, "summary": summarize(records, list(task_times)),
+                       "timing": {"per_task_s": task_times}}
             tmp = out / (PARTIAL_RESULTS + ".tmp")
             tmp.write_text(json.dumps(partial, indent=2) + "\n")
             os.replace(tmp, out / PARTIAL_RESULTS)

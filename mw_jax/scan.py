@@ -9,7 +9,7 @@ Parameter layout. Unrolled: ``<tower>/layers_<i>/<block params>`` (``block_<i>``
 DiT). Scanned: ``<tower>/layers/<block params>`` (``blocks`` in the DiT), every leaf with a
 leading layer axis of length ``num_layers``. The torch converter (``mw_jax.weights``)
 speaks the unrolled layout; :func:`stack_layers` / :func:`unstack_layers` convert between
-the two, and :data:`STACKED_NAME` tells the sharding rules which leaves carry the layer
+the two, and :data:`mw_jax.sharding.STACKED_NAME` tells the sharding rules which leaves carry the layer
 axis (it is never split: each scan iteration reads one layer).
 """
 
@@ -21,20 +21,11 @@ import flax.linen as nn
 import jax
 import numpy as np
 
-from mw_jax.sharding import STACKED_NAME, constrain  # noqa: F401 - STACKED_NAME re-exported
+from mw_jax.sharding import constrain
+from mw_jax.vision import remat_block
 
 # scanned stacks and the unrolled prefix each one replaces
 STACKS = {"layers": "layers_", "blocks": "block_"}
-
-
-def _remat(cls, remat: str):
-    if remat == "none":
-        return cls
-    if remat == "full":
-        return nn.remat(cls, prevent_cse=False)
-    if remat == "dots":
-        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable, prevent_cse=False)
-    raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
 
 
 def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
@@ -54,7 +45,7 @@ def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
             return constrain(y, ("batch", "seq", "embed")), None
 
     Step.__name__ = Step.__qualname__ = f"Scanned{block_cls.__name__}"
-    return nn.scan(_remat(Step, remat), variable_axes={"params": 0}, split_rngs={"params": True},
+    return nn.scan(remat_block(Step, remat, prevent_cse=False), variable_axes={"params": 0}, split_rngs={"params": True},
                    in_axes=(nn.broadcast,) * num_broadcast, length=length)
 
 

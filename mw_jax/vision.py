@@ -45,14 +45,19 @@ def as_dtype(dtype: Any):
     return jnp.dtype(dtype)
 
 
-def remat_block(cls, remat: str):
-    """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots")."""
+def remat_block(cls, remat: str, prevent_cse: bool = True):
+    """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots").
+
+    ``prevent_cse=False`` is for a block body under ``nn.scan`` (mw_jax/scan.py), where the
+    scan already keeps XLA from merging the recomputation away.
+    """
     if remat == "none":
         return cls
     if remat == "full":
-        return nn.remat(cls)
+        return nn.remat(cls, prevent_cse=prevent_cse)
     if remat == "dots":
-        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)
+        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+                        prevent_cse=prevent_cse)
     raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
 
 

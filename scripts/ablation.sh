@@ -32,8 +32,16 @@ cores=$(nproc)
 phases=${PHASES:-"data train eval"}
 frac=$(python3 -c "print(round(0.9 / $n, 3))")
 t0=$(date +%s)
-# seconds left before DEADLINE minus $1
-left_minus() { echo $(( DEADLINE - ($(date +%s) - t0) - $1 )); }
+# phase_timeout EXPLICIT RESERVE MIN WHAT -> seconds for a phase: EXPLICIT if set; else what
+# DEADLINE leaves minus RESERVE (refused below MIN); else 0 (no bound)
+phase_timeout() {
+  if [ -n "$1" ]; then echo "$1"
+  elif [ -n "${DEADLINE:-}" ]; then
+    local t=$(( DEADLINE - ($(date +%s) - t0) - $2 ))
+    [ "$t" -ge "$3" ] || { echo "only ${t}s left for $4 before DEADLINE" >&2; return 1; }
+    echo "$t"
+  else echo 0; fi
+}
 fail=0
 
 if [[ " $phases " == *" data "* ]]; then
@@ -43,11 +51,7 @@ t1=$(date +%s)
 echo "datagen: $((t1 - t0)) s"
 
 if [[ " $phases " == *" train "* ]]; then
-  if [ -n "${TRAIN_TIMEOUT:-}" ]; then train_timeout=$TRAIN_TIMEOUT
-  elif [ -n "${DEADLINE:-}" ]; then
-    train_timeout=$(left_minus ${EVAL_RESERVE:-150})
-    [ "$train_timeout" -ge 30 ] || { echo "only ${train_timeout}s left for training before DEADLINE" >&2; exit 1; }
-  else train_timeout=0; fi
+  train_timeout=$(phase_timeout "${TRAIN_TIMEOUT:-}" "${EVAL_RESERVE:-150}" 30 training) || exit 1
   echo "training: timeout ${train_timeout}s (0: none)"
   pids=()
   for v in $variants; do
@@ -77,11 +81,7 @@ PYEOF
 )
 echo "evaluating every variant at step $step"
 workers=$(( cores / n > 1 ? cores / n : 1 ))
-if [ -n "${EVAL_TIMEOUT:-}" ]; then eval_timeout=$EVAL_TIMEOUT
-elif [ -n "${DEADLINE:-}" ]; then
-  eval_timeout=$(left_minus 10)
-  [ "$eval_timeout" -ge 20 ] || { echo "only ${eval_timeout}s left for evaluation before DEADLINE" >&2; exit 1; }
-else eval_timeout=0; fi
+eval_timeout=$(phase_timeout "${EVAL_TIMEOUT:-}" 10 20 evaluation) || exit 1
 echo "evaluation: timeout ${eval_timeout}s (0: none), resuming finished tasks"
 pids=()
 for v in $variants; do

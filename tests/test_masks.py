@@ -54,13 +54,19 @@ def test_matches_gl_segmentation(task):
     assert grid >= 0.95 and full >= 0.9
 
 
-def test_forward_kinematics_matches_mujoco():
+def _assembly_mid_episode():
+    """The assembly env (seed 11) after 25 expert steps: arm moved, gripper in view."""
     env = envs.make_env("assembly", 11, image_size=16)
+    obs, _ = env.reset()
+    pol = envs.expert_policy("assembly")
+    for _ in range(25):
+        obs, *_ = env.step(pol.get_action(obs))
+    return env
+
+
+def test_forward_kinematics_matches_mujoco():
+    env = _assembly_mid_episode()
     try:
-        obs, _ = env.reset()
-        pol = envs.expert_policy("assembly")
-        for _ in range(25):
-            obs, *_ = env.step(pol.get_action(obs))
         m, d = env.model, env.data
         fk = jax.jit(masks.make_forward_kinematics(m))
         k = fk(*(jnp.asarray(x, jnp.float32) for x in (d.qpos, d.mocap_pos, d.mocap_quat, m.body_pos, m.body_quat)))
@@ -74,12 +80,8 @@ def test_forward_kinematics_matches_mujoco():
 def test_mjx_kinematics_path_matches_jax_path():
     """kinematics="mjx" (mjx.kinematics + camlight on the render-only model) gives the same
     poses as the pure-JAX FK and hence the same mask (one 16x16 frame: ~20 s on 2 cores)."""
-    env = envs.make_env("assembly", 11, image_size=16)
+    env = _assembly_mid_episode()
     try:
-        obs, _ = env.reset()
-        pol = envs.expert_policy("assembly")
-        for _ in range(25):
-            obs, *_ = env.step(pol.get_action(obs))
         m, d = env.model, env.data
         state = (d.qpos, d.mocap_pos, d.mocap_quat, m.body_pos, m.body_quat)
         by_jax = masks.ArmMaskRenderer(m, "corner4", 16, batch_size=1, kinematics="jax")

@@ -2,7 +2,6 @@
 stacked params shard without splitting the layer axis, and the layouts convert both ways."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec as P
