@@ -300,11 +300,12 @@ def test_scanned_policy_layout_merge_and_export(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, back, vlm_ref)
 
 
-@pytest.mark.parametrize("scan", [False, True])
-def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path, scan):
+def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path):
     """train.py --init-from: the VLM starts from the converted weights (lr 0 keeps them),
-    the heads start fresh, and the checkpoint's tokenizer setting is adopted; with
-    model.scan_layers the run holds the same weights stacked."""
+    the heads start fresh, and the checkpoint's tokenizer setting is adopted; under
+    model.scan_layers the run holds the same weights stacked. (Only the scanned layout runs
+    through the CLI, to keep CI short: the unscanned merge is the same code minus the
+    stacking, checked in-process by test_expected_shapes_match_init_and_merge_into_policy.)"""
     import train
     from mw_jax.checkpoint import load_assets, load_params
     from mw_jax.scan import stack_layers
@@ -312,12 +313,11 @@ def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path, scan):
     run = tmp_path / "run"
     train.main(["--config", "tiny", "--workdir", str(run), "--init-from", str(ckpt), "--fake-data",
                 "--no-progress", "train.steps=1", "train.learning_rate=0.0", "train.save_every=1",
-                f"model.scan_layers={str(scan).lower()}"])
+                "model.scan_layers=true"])
     params = load_params(run)
     _, vlm = load_internvl(ckpt, cache_dir=tmp_path / "cache")
-    if scan:
-        assert "layers" in params["vlm"]["decoder"] and "layers_0" not in params["vlm"]["decoder"]
-        vlm = stack_layers(vlm)
+    assert "layers" in params["vlm"]["decoder"] and "layers_0" not in params["vlm"]["decoder"]
+    vlm = stack_layers(vlm)
     np.testing.assert_array_equal(np.asarray(params["vlm"]["decoder"]["embed_tokens"]["embedding"]),
                                   vlm["decoder"]["embed_tokens"]["embedding"])
     flat_run = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(params["vlm"])[0]}
