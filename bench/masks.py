@@ -135,6 +135,8 @@ def main():
                                     kinematics=args.kinematics)
         kw = dict(mocap_pos=st["mocap_pos"], mocap_quat=st["mocap_quat"], body_pos=env.model.body_pos,
                   body_quat=env.model.body_quat, site_xpos=st["site_xpos"])
+        print(f"rays {R}, batch {B}: {ren.num_triangles} triangles in chunks of {ren.chunk}; "
+              f"StableHLO {len(ren.lower().as_text()) / 1e6:.2f}M chars; compiling + first batch", flush=True)
         ren.render(st["qpos"][:B], **{k: (v[:B] if k in ("mocap_pos", "mocap_quat", "site_xpos") else v)
                                       for k, v in kw.items()})
         compile_s = time.perf_counter() - t0

@@ -517,8 +517,13 @@ class ArmMaskRenderer:
         cam_id = self.cam_id
         res = self.resolution
         rotate_img = self.rotate
-        tri_arm = (jnp.asarray(packed["arm"][0]), jnp.asarray(packed["arm"][1]))
-        tri_other = (jnp.asarray(packed["other"][0]), jnp.asarray(packed["other"][1]))
+        # the scene (triangles, element ids, rays: ~2.6 MB at full meshes) is an ARGUMENT of
+        # the jitted render, not a closed-over constant: closed over, it was embedded in the
+        # HLO (6.1M characters at 64 rays) and the GPU backend did not finish compiling the
+        # fused intersection + min-reduction in 300 s (H100, 2026-12-15); CPU compiled it in ~1 s
+        self._scene = {"rays": rays,
+                       "arm": (jnp.asarray(packed["arm"][0]), jnp.asarray(packed["arm"][1])),
+                       "other": (jnp.asarray(packed["other"][0]), jnp.asarray(packed["other"][1]))}
         if kinematics == "mjx":
             # imported only here: mujoco.mjx pulls in trimesh (for mesh collisions), which the
             # pure-JAX path does not need (the GPU image has no trimesh)
@@ -567,23 +572,23 @@ class ArmMaskRenderer:
             tmin, _ = jax.lax.scan(step, jnp.full((dirs.shape[0],), jnp.inf, jnp.float32), (tris, elem))
             return tmin
 
-        def one_frame(qpos, mocap_pos, mocap_quat, body_pos, body_quat, site_xpos, use_site):
+        def one_frame(qpos, mocap_pos, mocap_quat, body_pos, body_quat, site_xpos, use_site, scene):
             k = kin(qpos, mocap_pos, mocap_quat, body_pos, body_quat)
             origin = k["cam_xpos"][cam_id].astype(jnp.float32)
             cmat = k["cam_xmat"][cam_id].astype(jnp.float32)
-            dirs = rays @ cmat.T  # world-frame directions (depth units along the view axis)
+            dirs = scene["rays"] @ cmat.T  # world-frame directions (depth units along the view axis)
             sx = jnp.where(use_site, site_xpos, k["site_xpos"])
             pos = jnp.concatenate([k["geom_xpos"], sx], 0).astype(jnp.float32)
             mat = jnp.concatenate([k["geom_xmat"], k["site_xmat"]], 0).astype(jnp.float32)
-            t_arm = nearest(origin, dirs, pos, mat, *tri_arm)
-            t_other = nearest(origin, dirs, pos, mat, *tri_other)
+            t_arm = nearest(origin, dirs, pos, mat, *scene["arm"])
+            t_other = nearest(origin, dirs, pos, mat, *scene["other"])
             mask = (t_arm < t_other).reshape(res, res)
             if rotate_img:
                 mask = mask[::-1, ::-1]
             return mask
 
         self._kin = jax.jit(jax.vmap(kin))
-        self._render_batch = jax.jit(jax.vmap(one_frame, in_axes=(0, 0, 0, 0, 0, 0, None)))
+        self._render_batch = jax.jit(jax.vmap(one_frame, in_axes=(0, 0, 0, 0, 0, 0, None, None)))
         self._jnp = jnp
 
     # ------------------------------------------------------------------ inputs
@@ -596,6 +601,14 @@ class ArmMaskRenderer:
         if x.shape != (n,) + shape:
             raise ValueError(f"expected shape {(n,) + shape} or {shape}, got {x.shape}")
         return x
+
+    def lower(self):
+        """The jitted batch render lowered for this renderer's batch size (``jax.stages.Lowered``:
+        ``.as_text()``, ``.compile()``), e.g. to time its compilation apart from rendering."""
+        b, f32 = self.batch_size, np.float32
+        args = [np.zeros((b, self.nq), f32), np.zeros((b, self.nmocap, 3), f32), np.zeros((b, self.nmocap, 4), f32),
+                np.zeros((b, self.nbody, 3), f32), np.zeros((b, self.nbody, 4), f32), np.zeros((b, self.nsite, 3), f32)]
+        return self._render_batch.lower(*args, False, self._scene)
 
     def render(self, qpos, mocap_pos=None, mocap_quat=None, body_pos=None, body_quat=None,
                site_xpos=None) -> np.ndarray:
@@ -626,7 +639,7 @@ class ArmMaskRenderer:
                 sx, use = np.asarray(site_xpos[s:s + b], np.float32), True
                 if k < b:
                     sx = np.concatenate([sx, np.repeat(sx[-1:], b - k, 0)])
-            masks = self._render_batch(*jchunk, self._jnp.asarray(sx), use)
+            masks = self._render_batch(*jchunk, self._jnp.asarray(sx), use, self._scene)
             out.append(np.asarray(masks)[:k])
         return np.concatenate(out) if out else np.zeros((0, self.resolution, self.resolution), bool)
 

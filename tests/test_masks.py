@@ -121,6 +121,21 @@ def test_jax_kinematics_path_needs_no_mjx():
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-2000:]
 
 
+def test_scene_is_an_argument_not_a_constant_of_the_jitted_render():
+    """The triangles (~72k at full meshes) and rays reach the jitted render as arguments: closed
+    over, they were embedded as HLO constants (6.1M characters of StableHLO at 64 rays), and
+    the H100's compiler did not finish the fused intersection in 300 s. The arm/other split
+    and the rays are still the renderer's own, so the masks are unchanged (the GL tests)."""
+    r = masks.renderer_for_task("pick-place", resolution=64, batch_size=8)
+    assert r.num_triangles["arm"] + r.num_triangles["other"] > 50_000  # full meshes
+    text = r.lower().as_text()
+    assert len(text) < 1_000_000, len(text)  # it was 6.07M with the scene closed over
+    signature = text[text.index("func.func public @main"):].split("\n", 1)[0]
+    arm_tris = "x".join(map(str, r._scene["arm"][0].shape))  # (chunks, chunk, 3, 3), padded
+    assert f"tensor<{arm_tris}xf32>" in signature, signature
+    np.testing.assert_array_equal(r.render(r.model.qpos0), r.render(r.model.qpos0))
+
+
 def test_arm_bodies_exclude_head():
     env = envs.make_env("pick-place", 0, image_size=16)
     try:
