@@ -451,8 +451,8 @@ class PeerPolicy(nn.Module):
 
     def sample_actions(self, obs, noise, num_steps=10, encode=None, velocity=None):
         """Euler from tau = 1 to 0 (mw_jax.flow.euler_sample); ``encode``/``velocity`` may be compiled."""
-        encode = encode or self.encode
-        velocity = velocity or self.dit
+        encode = self.encode if encode is None else encode  # not `or`: a compiled module has no truth value
+        velocity = self.dit if velocity is None else velocity
         ctx, P, _ = encode(obs["image"], obs["tokens"], obs["token_mask"], obs["proprio"])
         x = noise.float()
         dt = 1.0 / num_steps
