@@ -25,7 +25,8 @@ incl. image placeholders, then the action queries), H the action horizon:
     model FLOPs = 3 * B * fwd   (backward = 2 x forward); embeddings lookups count 0.
 
 MFU = model FLOPs / step time / measured bf16 matmul rate. "HFU (XLA)" uses the compiled
-step's own ``cost_analysis()['flops']`` instead, which includes remat recomputation.
+step's own ``cost_analysis()['flops']`` instead, which includes remat recomputation; it is
+left out ("-") under ``model.scan_layers``, where XLA counts each scanned tower's body once.
 tokens/s counts decoder tokens (B * S per step). The table is printed last.
 """
 
@@ -181,7 +182,9 @@ def run_child(args) -> dict:
     compiled = lowered.compile()
     result["compile_s"] = time.perf_counter() - t
     phase(f"compiled in {result['compile_s']:.1f}s; {args.warmup} warm-up + {args.steps} timed steps")
-    result["xla_flops"] = _cost_flops(compiled)
+    # XLA's cost analysis counts a while loop's body once, so under model.scan_layers it misses
+    # all but one block per tower (the H100 run of 2026-12-15 showed "HFU 0.1%"): not reported
+    result["xla_flops"] = None if cfg.model.scan_layers else _cost_flops(compiled)
     try:
         ma = compiled.memory_analysis()
         result["xla_temp_bytes"] = int(ma.temp_size_in_bytes)
