@@ -45,6 +45,10 @@ class VisionConfig:
     qkv_bias: bool = True
     use_qk_norm: bool = False
     layer_scale_init: float = 0.1
+    # jax.nn.dot_product_attention's implementation for the ViT's 1025-token self-attention:
+    # None = JAX's choice (XLA today), "xla", or "cudnn" (fused flash attention on NVIDIA
+    # GPUs; bf16/fp16 compute only). Not a checkpoint property: --init-from keeps it.
+    attention_impl: str | None = None
 
     @property
     def grid(self) -> int:
@@ -253,6 +257,10 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.dit.condition must be prefix, add or cross, got {m.dit.condition!r}")
     if m.dit.condition == "add" and m.aimg.num_queries != m.action_horizon:
         raise ConfigError("model.dit.condition='add' needs model.aimg.num_queries == model.action_horizon")
+    if m.vision.attention_impl not in (None, "xla", "cudnn"):
+        raise ConfigError(f"model.vision.attention_impl must be none, 'xla' or 'cudnn', got {m.vision.attention_impl!r}")
+    if m.vision.attention_impl == "cudnn" and m.dtype == "float32":
+        raise ConfigError("model.vision.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
     if m.vision.image_size % m.vision.patch_size:
         raise ConfigError("model.vision.image_size must be a multiple of model.vision.patch_size")
     if (m.vision.grid * m.projector.downsample_ratio) % 1:

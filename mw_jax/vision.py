@@ -119,7 +119,7 @@ class VisionAttention(nn.Module):
             q = RMSNorm(1e-6, name="q_norm")(q)
             k = RMSNorm(1e-6, name="k_norm")(k)
         q, k, v = (a.reshape(b, t, h, c // h) for a in (q, k, v))
-        o = jax.nn.dot_product_attention(q, k, v, scale=(c // h) ** -0.5)
+        o = jax.nn.dot_product_attention(q, k, v, scale=(c // h) ** -0.5, implementation=self.cfg.attention_impl)
         return dense(c, self.dtype, "projection_layer")(o.reshape(b, t, c))
 
 

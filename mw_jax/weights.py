@@ -257,7 +257,8 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
         num_heads=int(vc.get("num_attention_heads", base.vision.num_heads)),
         mlp_dim=int(vc.get("intermediate_size", base.vision.mlp_dim)),
         layer_norm_eps=float(vc.get("layer_norm_eps", base.vision.layer_norm_eps)),
-        qkv_bias=qkv_bias, use_qk_norm=qk_norm, layer_scale_init=ls_init)
+        qkv_bias=qkv_bias, use_qk_norm=qk_norm, layer_scale_init=ls_init,
+        attention_impl=base.vision.attention_impl)  # a runtime choice, not the checkpoint's
     decoder = DecoderConfig(
         vocab_size=int(tc.get("vocab_size", base.decoder.vocab_size)),
         hidden_size=hidden,
