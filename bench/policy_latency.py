@@ -120,7 +120,8 @@ def main(argv=None):
                    "p90_ms": 1e3 * _pct(ts, 0.9), "min_ms": 1e3 * min(ts), "iters": a.iters,
                    "num_steps": a.num_steps, "compile_s": t_compile,
                    "infer_gflop_per_sample": flops / 1e9, "model_tflops": flops * B / med / 1e12,
-                   "peak_mem_gib": mem.get("peak_bytes_in_use", 0) / 2 ** 30 if mem else None}
+                   "peak_mem_gib": mem.get("peak_bytes_in_use", 0) / 2 ** 30 if mem else None,
+                   "program_gib": _program_gib(compiled)}
             if a.breakdown:
                 enc = encode.lower(params, obs).compile()
                 ets, _ = time_calls(enc, (params, obs), a.iters, a.warmup)
@@ -137,15 +138,28 @@ def main(argv=None):
     return rep
 
 
+def _program_gib(compiled) -> float | None:
+    """What the compiled sampling program itself needs (XLA's memory analysis: parameters +
+    observation + output + temporaries, less aliasing), unlike the device's lifetime peak,
+    which also holds the jitted init's float32 temporaries (the H100 run: 8.52 GiB at batch 1
+    and 25 alike)."""
+    try:
+        ma = compiled.memory_analysis()
+        return (ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
+                - ma.alias_size_in_bytes) / 2 ** 30
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        return None
+
+
 def format_table(rep) -> str:
     v = rep["versions"]
     lines = [f"device {rep['device']}; jax {v['jax']}, flax {v['flax']}, python {v['python']}; config {rep['config']}",
-             "", "| mw_jax latency | batch | seq (dec/vis) | dtype | median ms | p90 ms | model TFLOP/s | peak GiB | compile s | encode ms | DiT step ms |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "", "| mw_jax latency | batch | seq (dec/vis) | dtype | median ms | p90 ms | model TFLOP/s | peak GiB | program GiB | compile s | encode ms | DiT step ms |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rep["rows"]:
         f = lambda k, fmt=".2f": "-" if r.get(k) is None else format(r[k], fmt)  # noqa: E731
         lines.append(f"| {r['variant']} | {r['batch']} | {r['seq_len']}/{r['vision_tokens']} | {r['dtype']} | "
-                     f"{r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['model_tflops']:.2f} | {f('peak_mem_gib')} | "
+                     f"{r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['model_tflops']:.2f} | {f('peak_mem_gib')} | {f('program_gib')} | "
                      f"{r['compile_s']:.1f} | {f('encode_ms')} | {f('dit_step_ms', '.3f')} |")
     return "\n".join(lines)
 
