@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Benchmark suite for issue #7, in ONE GPU call (< 9 minutes on an H100):
 #   ceilings -> mw_jax train step -> peer train (eager) -> mw_jax latency -> peer latency (eager)
-#   -> masks (if bench/masks.py exists) -> peer torch.compile train / latency (if time is left)
+#   -> masks (if bench/masks.py exists) -> mw_jax train step with cuDNN ViT attention
+#   -> peer torch.compile train / latency (if time is left)
 # then one combined markdown table (card, versions) printed last.
 #
 #   [OUT=dir] bash bench/suite.sh            # from the repo root; logs + JSON go to $OUT
@@ -18,6 +19,7 @@
 #   SUITE_TRAIN_CAP=210     seconds for the train_step part (all its remat children)
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
+#   SUITE_CUDNN=1           1: also the train step with model.vision.attention_impl=cudnn (last remat policy)
 #   SUITE_COMPILE=auto      auto: compiled peer variants only if >= 150 s / 90 s are left; 0: never; 1: try
 #   SUITE_XLA_CACHE=0       1: persistent XLA compilation cache in /tmp (faster reruns on a warm
 #                           machine; the compile times reported are then cache hits)
@@ -116,6 +118,14 @@ if [ -f bench/masks.py ]; then
   run_part masks 90 0 "$PY" bench/masks.py ${SUITE_MASKS_ARGS:-}
 fi
 
+if [ "${SUITE_CUDNN:-1}" = 1 ] && [ -f bench/train_step.py ]; then
+  # the ViT's attention through cuDNN's fused kernel (model.vision.attention_impl=cudnn), the
+  # suspect for the 17-18% MFU of the first scanned H100 run; the last SUITE_REMAT policy
+  REMATN=${REMAT##*,}
+  run_part train_step_cudnn 130 0 "$PY" bench/train_step.py --config "$CONFIG" --remat "$REMATN" \
+    --batch "$SUITE_BATCH" --steps 10 --timeout 120 model.vision.attention_impl=cudnn
+fi
+
 if [ "$COMPILE" != 0 ]; then
   L=$(left)
   if [ "$COMPILE" = 1 ] || [ "$L" -ge 150 ]; then
@@ -196,7 +206,7 @@ for k, r in ceil.items():
 
 tflop = train_flops_per_sample(cfg)
 # mw_jax train step: quick_step's table (| remat | step s | samples/s | XLA TFLOP/s | MFU % | peak GiB | compile s | loss |)
-for name in ("train_step", "quick_step"):
+for name in ("train_step", "train_step_cudnn", "quick_step"):
     log = out / f"{name}.log"
     if not log.exists():
         continue
@@ -217,7 +227,8 @@ for name in ("train_step", "quick_step"):
                 continue
             r = json.loads(line[len("BENCH_RESULT "):])
             sps = r["samples_per_s"]
-            add("train step", "jax", f"train_step.py, remat={r['remat']}", r["batch"], r.get("dtype", "") + " compute, fp32 params",
+            label = f"train_step.py, remat={r['remat']}" + (", ViT attention cudnn" if name.endswith("cudnn") else "")
+            add("train step", "jax", label, r["batch"], r.get("dtype", "") + " compute, fp32 params",
                 1e3 * r["step_s"], None, sps, tflop * sps / 1e12,
                 (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
                 f"{st(name)}; its MFU {100 * r['mfu']:.1f}% of its matmul {r['matmul_flops_per_s'] / 1e12:.0f} TFLOP/s"
