@@ -137,13 +137,13 @@ def test_sigkill_between_saves_then_resume(tmp_path):
     last = ck.latest_step(killed)
     assert last is not None and last < 30, f"the run finished before it was killed (latest {last})"
 
-    r = subprocess.run(_train_cmd(killed, "--resume"), cwd=REPO_ROOT, env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert f"at step {last} (data position {last})" in r.stderr, r.stderr[-3000:]
-    r = subprocess.run(_train_cmd(full), cwd=REPO_ROOT, env=env, capture_output=True, text=True,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
+    # the resumed and the uninterrupted run are independent processes: run them side by side
+    procs = [subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True) for cmd in (_train_cmd(killed, "--resume"), _train_cmd(full))]
+    (_, resumed_err), (_, full_err) = (p.communicate(timeout=300) for p in procs)
+    assert procs[0].returncode == 0, resumed_err[-3000:]
+    assert f"at step {last} (data position {last})" in resumed_err, resumed_err[-3000:]
+    assert procs[1].returncode == 0, full_err[-3000:]
 
     assert ck.latest_step(killed) == ck.latest_step(full) == 30
     a, b = ck.load_params(killed), ck.load_params(full)
