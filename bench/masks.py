@@ -136,14 +136,17 @@ def main():
         kw = dict(mocap_pos=st["mocap_pos"], mocap_quat=st["mocap_quat"], body_pos=env.model.body_pos,
                   body_quat=env.model.body_quat, site_xpos=st["site_xpos"])
         print(f"rays {R}, batch {B}: {ren.num_triangles} triangles in chunks of {ren.chunk}; "
-              f"StableHLO {len(ren.lower().as_text()) / 1e6:.2f}M chars; compiling + first batch", flush=True)
+              f"compiling + first batch", flush=True)
         ren.render(st["qpos"][:B], **{k: (v[:B] if k in ("mocap_pos", "mocap_quat", "site_xpos") else v)
                                       for k, v in kw.items()})
         compile_s = time.perf_counter() - t0
         t = time.perf_counter()
         got = ren.render(st["qpos"], **kw)
         ray_ps = n / (time.perf_counter() - t)
-        print(f"rays {R}: {ray_ps:.1f} masks/s (batch {B}, {ren.num_triangles}, chunk {ren.chunk})", flush=True)
+        # lowered again only for its size, after the timings (it is not the jit's cached program)
+        hlo_mchars = len(ren.lower().as_text()) / 1e6
+        print(f"rays {R}: {ray_ps:.1f} masks/s (batch {B}, {ren.num_triangles}, chunk {ren.chunk}; "
+              f"StableHLO {hlo_mchars:.2f}M chars)", flush=True)
         gl_ps = full = grid = float("nan")
         if not args.no_gl:
             try:
