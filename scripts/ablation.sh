@@ -29,6 +29,10 @@ steps=${1:-3000}; shift || true
 variants=${VARIANTS:-"baseline aimg_no_lmotion aimg aimg_hrc"}
 episodes=${EVAL_EPISODES:-25}
 py=${PYTHON:-python3}
+# one persistent XLA cache for every process: a resumed run (RESUME=1, a second call on the same
+# machine) and the evaluation reuse the executables the first call compiled (the first 100
+# steps of four concurrent runs took ~140 s on an H100, mostly compiling)
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-${TMPDIR:-/tmp}/mw_jax_xla_cache}
 config=${CONFIG:-configs/small.py}
 root=${ROOT:-runs/ablation}
 mkdir -p "$root"

@@ -19,6 +19,8 @@ def _run(tmp_path, *extra_env, phases=None, steps=6):
                EVAL_EPISODES="1", PYTHON=sys.executable, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_force_host_platform_device_count=8", "")  # one device, as on a GPU host
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env["TMPDIR"] = str(tmp_path)  # the script's default XLA cache lands under it
     env.update(dict(extra_env))
     if phases:
         env["PHASES"] = phases
@@ -41,6 +43,8 @@ def test_ablation_script_trains_and_evaluates_every_variant_at_one_step(tmp_path
         assert set(res["summary"]["per_task"]) == {"pick-place", "hand-insert"}
         rows = [json.loads(line) for line in (tmp_path / "runs" / v / "metrics.jsonl").read_text().splitlines()]
         assert max(row.get("step", 0) for row in rows) == 6
+    # every process shared one persistent XLA cache, so a later call on the machine compiles less
+    assert any((tmp_path / "mw_jax_xla_cache").iterdir())
 
     # a second lease with PHASES=eval evaluates only what is missing
     (tmp_path / "runs" / "aimg_hrc" / "eval" / "results.json").unlink()
