@@ -2,6 +2,7 @@
 
   python evaluate.py --checkpoint exports/x [--tasks pick-place,assembly] [--episodes 25]
       [--max-steps 175] [--execute-steps 2] [--video N] [--out DIR] [--workers N] [--resume]
+      [--seed-set eval|train]
 
 See docs/EVALUATION.md and mw_jax/evaluation.py. Imports stay inside main(): env worker
 processes are spawned and re-import this file.
@@ -31,6 +32,9 @@ def parse_args(argv=None):
     ap.add_argument("--out", default=None, help="output dir (default: <export>/eval or <run>/eval/step_N)")
     ap.add_argument("--workers", type=int, default=None, help="env worker processes (0: in-process)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
+    ap.add_argument("--seed-set", choices=("eval", "train"), default="eval",
+                    help="layout seeds: the shared eval seeds (the protocol), or the training "
+                         "demonstrations' seeds (a fit check; not the paper's protocol)")
     ap.add_argument("--allow-untrained-tasks", action="store_true",
                     help="allow MetaWorld tasks the policy was not trained on")
     ap.add_argument("--no-progress", action="store_true", help="no tqdm bars")
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
                  execute_steps=args.execute_steps, workers=args.workers, video=args.video,
                  video_format=args.video_format, out_dir=args.out, seed=args.seed,
                  allow_untrained=args.allow_untrained_tasks, progress=not args.no_progress,
-                 resume=args.resume)
+                 resume=args.resume, seed_set=args.seed_set)
     except ExportError as e:
         print(f"evaluate.py: error: {e}", file=sys.stderr)
         return 2

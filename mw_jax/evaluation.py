@@ -322,14 +322,49 @@ def _task_key(seed: int, task: str):
     return jax.random.fold_in(jax.random.PRNGKey(seed), envs.TASKS.index(task))
 
 
+SEED_SETS = ("eval", "train")
+
+
+def demonstration_seeds(policy, task: str, episodes: int) -> list[int]:
+    """The layout seeds of the first ``episodes`` training demonstrations of ``task``.
+
+    Read from the dataset manifest saved in the checkpoint's assets (``dataset.manifest.episodes``).
+    Evaluating on them (``seed_set="train"``) asks whether the policy reproduces its own
+    demonstrations in closed loop: a fit check, not the paper's protocol.
+    """
+    from mw_jax.export import ExportError
+
+    ds = dict(policy.manifest.get("dataset") or {})
+    eps = (ds.get("manifest") or ds).get("episodes")
+    if not eps:
+        raise ExportError(f"seed_set='train' needs the training dataset's episode list (assets: "
+                          f"dataset.manifest.episodes), which {policy.source} does not have")
+    task_seeds = [int(e["seed"]) for e in eps if e.get("task") == task]
+    if len(task_seeds) < episodes:
+        raise ExportError(f"seed_set='train': the training data of {policy.source} has "
+                          f"{len(task_seeds)} demonstrations of {task}, fewer than episodes={episodes}")
+    return task_seeds[:episodes]
+
+
+def task_seed_list(policy, task: str, episodes: int, seed_set: str = "eval") -> list[int]:
+    """Layout seeds of one task's episodes: the shared eval seeds, or the demonstrations' seeds."""
+    if seed_set == "eval":
+        return seeds.eval_seeds(task, episodes)
+    if seed_set == "train":
+        return demonstration_seeds(policy, task, episodes)
+    from mw_jax.export import ExportError
+
+    raise ExportError(f"seed_set must be one of {SEED_SETS}, got {seed_set!r}")
+
+
 def run_task(policy, pool: EnvPool, task: str, *, episodes: int, max_steps: int, execute_steps: int,
              video: int = 0, video_dir: pathlib.Path | None = None, video_format: str = "gif",
-             seed: int = 0, progress: bool = True) -> tuple[list[dict], list[str]]:
+             seed: int = 0, progress: bool = True, seed_set: str = "eval") -> tuple[list[dict], list[str]]:
     """All episodes of one task -> (episode records, written video paths)."""
     import jax
     from tqdm import tqdm
 
-    task_seeds = seeds.eval_seeds(task, episodes)
+    task_seeds = task_seed_list(policy, task, episodes, seed_set)
     manifest = policy.manifest
     first = pool.reset(task, task_seeds, image_size=int(manifest["image_size"]), camera=str(manifest["camera"]),
                        shadows=bool(manifest.get("shadows", False)), max_steps=int(max_steps))
@@ -447,7 +482,7 @@ def _resumed_tasks(path: pathlib.Path, checkpoint: str, step, protocol: dict) ->
     if part.get("checkpoint") != checkpoint or part.get("step") != step:
         raise ExportError(f"resume: {path} is of checkpoint {part.get('checkpoint')} step {part.get('step')}, "
                           f"this run evaluates {checkpoint} step {step}")
-    old = part.get("protocol", {})
+    old = {"seed_set": "eval", **part.get("protocol", {})}  # results written before seed_set existed
     for k in sorted(set(old) | set(protocol)):
         if k not in _RESUME_FREE_KEYS and old.get(k) != protocol.get(k):
             raise ExportError(f"resume: {path} has protocol {k}={old.get(k)!r}, this run {k}={protocol.get(k)!r}")
@@ -463,7 +498,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
              max_steps: int | None = None, execute_steps: int | None = None, workers: int | None = None,
              video: int = 0, video_format: str = "gif", out_dir: str | os.PathLike | None = None,
              seed: int = 0, allow_untrained: bool = False, progress: bool = True, print_table: bool = True,
-             resume: bool = False) -> dict:
+             resume: bool = False, seed_set: str = "eval") -> dict:
     """Run the protocol (module docstring) and write results.json / results.md / videos.
 
     ``policy``: a :class:`mw_jax.export.LoadedPolicy` or a path for ``load_policy``.
@@ -472,6 +507,8 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
     ``out_dir``'s ``results.partial.json`` (same checkpoint, step and protocol, else an
     :class:`ExportError` naming what differs) and run only the others; every task draws its
     own noise key, so a resumed run gives the episodes an uninterrupted one would.
+    ``seed_set="train"`` runs the episodes on the training demonstrations' layout seeds
+    (:func:`demonstration_seeds`), a fit check that is not the paper's protocol.
     Returns the results dict (``results.json``).
     """
     from mw_jax.export import ExportError, load_policy
@@ -500,8 +537,10 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
     protocol = {
         "tasks": tasks, "episodes": episodes, "max_steps": max_steps, "execute_steps": execute_steps,
         "action_horizon": H, "num_denoise_steps": policy.num_denoise_steps,
-        "seeds": "mw_jax.seeds.eval_seeds(task, episodes)",
-        "seed_lists": {t: seeds.eval_seeds(t, episodes) for t in tasks},
+        "seeds": ("mw_jax.seeds.eval_seeds(task, episodes)" if seed_set == "eval" else
+                  "the first `episodes` training demonstrations' seeds of each task (seed_set='train')"),
+        "seed_set": seed_set,
+        "seed_lists": {t: task_seed_list(policy, t, episodes, seed_set) for t in tasks},
         "camera": policy.manifest["camera"], "image_size": int(policy.manifest["image_size"]),
         "shadows": bool(policy.manifest.get("shadows", False)),
         "rotate_180": envs.is_corner_camera(policy.manifest["camera"]),
@@ -509,7 +548,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
         "rng_seed": seed, "workers": workers,
     }
     protocol["paper_protocol"] = (all(protocol[k] == v for k, v in PAPER_PROTOCOL.items())
-                                  and set(tasks) == set(envs.TASKS))
+                                  and set(tasks) == set(envs.TASKS) and seed_set == "eval")
     t0 = time.perf_counter()
     records: list[dict] = []
     videos: list[str] = []
@@ -524,7 +563,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             t = time.perf_counter()
             recs, vids = run_task(policy, pool, task, episodes=episodes, max_steps=max_steps,
                                   execute_steps=execute_steps, video=video, video_dir=video_dir,
-                                  video_format=video_format, seed=seed, progress=progress)
+                                  video_format=video_format, seed=seed, progress=progress, seed_set=seed_set)
             task_times[task] = round(time.perf_counter() - t, 2)
             records.extend(recs)
             videos.extend(vids)
@@ -560,8 +599,10 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     notes = [
         "",
-        f"Success rate (%) over {episodes} episodes per task on `mw_jax.seeds.eval_seeds`; "
-        f"{max_steps}-step limit; execute {execute_steps} of {H} predicted actions before replanning; "
+        f"Success rate (%) over {episodes} episodes per task on "
+        + ("`mw_jax.seeds.eval_seeds`; " if seed_set == "eval" else
+           "the seeds of the training demonstrations (a fit check, not the paper's protocol); ")
+        + f"{max_steps}-step limit; execute {execute_steps} of {H} predicted actions before replanning; "
         f"{policy.num_denoise_steps} denoising steps; camera {protocol['camera']} at "
         f"{protocol['image_size']} px."
         + ("" if protocol["paper_protocol"] else " Not the paper's full protocol (see results.json: protocol)."),

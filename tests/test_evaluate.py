@@ -217,3 +217,28 @@ def test_interrupted_evaluation_keeps_finished_tasks(tiny_export, tmp_path, monk
                                 workers=0, out_dir=tmp_path / "whole", progress=False, print_table=False)
     assert resumed["episodes"] == whole["episodes"] and resumed["summary"] == whole["summary"]
     assert list(resumed["timing"]["per_task_s"]) == ["pick-place", "hand-insert"]
+
+
+def test_seed_set_train_replays_the_demonstrations_layouts(tmp_path):
+    """seed_set='train' runs episodes on the training demonstrations' seeds, read from the
+    dataset manifest train.py saves in the checkpoint assets; it is marked as not the protocol,
+    and asking for more episodes than demonstrations names the task and the count."""
+    cfg = load_config("tiny:baseline")
+    demo = seeds.train_seed_list("hand-insert", 3)
+    dataset = {"path": "data/x", "num_samples": 10, "manifest": {
+        "camera": "corner4", "image_size": 56, "tasks": ["hand-insert"],
+        "episodes": [{"task": "pick-place", "seed": 7}] + [{"task": "hand-insert", "seed": s} for s in demo[1:]]}}
+    params, norm = _random_params(cfg, seed=2), export.parse_norm_stats(None, cfg.model.proprio_dim)
+    pol = export.LoadedPolicy(cfg, params, norm, export.make_manifest(cfg, dataset), {"step": 0}, source=tmp_path / "run")
+    res = evaluation.evaluate(pol, tasks=["hand-insert"], episodes=2, max_steps=2, execute_steps=1, workers=0,
+                              out_dir=tmp_path / "out", progress=False, print_table=False, seed_set="train")
+    assert [e["seed"] for e in res["episodes"]] == demo[1:]
+    assert res["protocol"]["seed_set"] == "train" and not res["protocol"]["paper_protocol"]
+    assert "fit check" in (tmp_path / "out" / "results.md").read_text()
+    with pytest.raises(export.ExportError, match="2 demonstrations of hand-insert, fewer than episodes=3"):
+        evaluation.evaluate(pol, tasks=["hand-insert"], episodes=3, workers=0, out_dir=tmp_path / "o3",
+                            progress=False, print_table=False, seed_set="train")
+    bare = export.LoadedPolicy(cfg, params, norm, export.make_manifest(cfg, None), {"step": 0}, source=tmp_path / "bare")
+    with pytest.raises(export.ExportError, match="dataset.manifest.episodes"):
+        evaluation.evaluate(bare, tasks=["hand-insert"], episodes=1, workers=0, out_dir=tmp_path / "o4",
+                            progress=False, print_table=False, seed_set="train")
