@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# What the GPU runs so far still lack, for a short GPU lease (~450 s), most wanted first, so a
+# What the GPU runs so far still lack, for a short GPU lease (~560 s), most wanted first, so a
 # lease that ends early still returns the first parts:
 #   1. masks: arm masks (bench/masks.py defaults: 64 and 224 rays against MuJoCo GL on the same
 #      machine; the precomputed-triangle kernel, new since the 4-minute compile of session 6);
@@ -8,14 +8,17 @@
 #      (model.vision.attention_impl=cudnn, odd length padded since session 6) and a 2-step profile
 #   3. graphs: policy latency with cuDNN attention and XLA command buffers (CUDA graphs) also
 #      around while loops (--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL), batch 1 and 25
-#   4. step: the train step with XLA attention and a 2-step profile (the per-component split)
-#   5. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
+#   4. unscanned: policy latency with cuDNN attention and the towers unrolled
+#      (model.scan_layers=false): no while loop over layers, so XLA's default command buffers
+#      capture each tower whole; the other candidate fix for the batch-1 gap to the compiled peer
+#   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
+#   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows)
 # No PyTorch peer (its rows are in docs/PERFORMANCE.md from the suite runs). Each part under
 # its own timeout; the logs are packed into $OUT/short.tgz every 10 s, so a lease cut short
 # still returns what had finished.
 #
-#   OUT=dir bash bench/short.sh          # SHORT_PARTS="masks cudnn graphs step latency" picks parts
+#   OUT=dir bash bench/short.sh          # SHORT_PARTS="masks cudnn graphs unscanned step latency" picks parts
 # CPU smoke test: SHORT_CONFIG=configs/tiny.py SHORT_BATCH=2 SHORT_LAT_BATCH=1,2 \
 #   SHORT_MASKS_ARGS="--rays 16 --batch 8 --frames 8 --workers 1" bash bench/short.sh
 # (on a CPU the cudnn parts refuse the float32 tiny config by name, as they should)
@@ -26,7 +29,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 PY=${PYTHON:-python3}
 S=$(mktemp -d /tmp/mw_short.XXXXXX)
 OUT=${OUT:-$S}
-PARTS=${SHORT_PARTS:-masks cudnn graphs step latency}
+PARTS=${SHORT_PARTS:-masks cudnn graphs unscanned step latency}
 CONFIG=${SHORT_CONFIG:-configs/full.py}
 B=${SHORT_BATCH:-16}
 want() { [[ " $PARTS " == *" $1 "* ]]; }
@@ -46,6 +49,9 @@ parts() {
   want graphs && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
     part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
     --iters 30 --param-dtype bfloat16 --json "$S/latency_graphs.json" model.vision.attention_impl=cudnn
+  want unscanned && part latency_unscanned 120 "$PY" bench/policy_latency.py --config "$CONFIG" \
+    --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --json "$S/latency_unscanned.json" \
+    model.vision.attention_impl=cudnn model.scan_layers=false
   want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145
   want latency && part latency_cudnn 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
@@ -55,7 +61,7 @@ parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
 tar czf "$OUT/short.tgz" -C "$S" .
 cat "$S/machine.txt"
-for f in masks train_step_cudnn latency_graphs train_step latency_cudnn; do
+for f in masks train_step_cudnn latency_graphs latency_unscanned train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done
