@@ -530,6 +530,8 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
         raise ExportError(f"execute_steps must be in 1..{H} (the action chunk length), got {execute_steps}")
     if episodes < 1 or max_steps < 1:
         raise ExportError("episodes and max_steps must be >= 1")
+    if seed_set not in SEED_SETS:
+        raise ExportError(f"seed_set must be one of {SEED_SETS}, got {seed_set!r}")
     out = pathlib.Path(out_dir) if out_dir is not None else default_out_dir(policy)
     out.mkdir(parents=True, exist_ok=True)
     video_dir = out / "videos" if video > 0 else None

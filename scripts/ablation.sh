@@ -30,8 +30,9 @@ variants=${VARIANTS:-"baseline aimg_no_lmotion aimg aimg_hrc"}
 episodes=${EVAL_EPISODES:-25}
 py=${PYTHON:-python3}
 # one persistent XLA cache for every process: a resumed run (RESUME=1, a second call on the same
-# machine) and the evaluation reuse the executables the first call compiled (the first 100
-# steps of four concurrent runs took ~140 s on an H100, mostly compiling)
+# machine) and a later evaluation call reuse what earlier processes compiled (on an H100 the
+# first 100 steps of four concurrent runs took ~140 s against ~19 s at the steady rate: compile
+# and start-up)
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-${TMPDIR:-/tmp}/mw_jax_xla_cache}
 config=${CONFIG:-configs/small.py}
 root=${ROOT:-runs/ablation}

@@ -239,6 +239,9 @@ def test_seed_set_train_replays_the_demonstrations_layouts(tmp_path):
         evaluation.evaluate(pol, tasks=["hand-insert"], episodes=3, workers=0, out_dir=tmp_path / "o3",
                             progress=False, print_table=False, seed_set="train")
     bare = export.LoadedPolicy(cfg, params, norm, export.make_manifest(cfg, None), {"step": 0}, source=tmp_path / "bare")
+    with pytest.raises(export.ExportError, match="seed_set must be one of"):
+        evaluation.evaluate(pol, tasks=["hand-insert"], episodes=1, workers=0, out_dir=tmp_path / "o5",
+                            progress=False, print_table=False, seed_set="test")
     with pytest.raises(export.ExportError, match="dataset.manifest.episodes"):
         evaluation.evaluate(bare, tasks=["hand-insert"], episodes=1, workers=0, out_dir=tmp_path / "o4",
                             progress=False, print_table=False, seed_set="train")
