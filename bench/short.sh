@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# What the GPU runs so far still lack, for a short GPU lease (~560 s), most wanted first, so a
-# lease that ends early still returns the first parts:
+# What the GPU runs so far still lack, for a short GPU lease, most wanted first, so a lease that
+# ends early still returns the first parts (~650 s in all, by the parts' times so far; the part
+# timeouts add up to 760 s, so one 10-minute call may cut the last part or two):
 #   1. masks: arm masks (bench/masks.py defaults: 64 and 224 rays against MuJoCo GL on the same
 #      machine; the precomputed-triangle kernel, new since the 4-minute compile of session 6);
 #      first because it is what issue #4 still lacks
