@@ -131,42 +131,45 @@ def main():
     print(f"one 175-step expert episode with {args.episode_image_size}px RGB: {ep_s:.2f} s (CPU, "
           f"estimated from 40 steps)", flush=True)
     modes = [None if m == "auto" else bool(int(m)) for m in args.precompute.split(",")]
-    for R, B, pre in [(R, B, m) for R, B in zip(rays, batches) for m in modes]:
+    for R, B in zip(rays, batches):
         n = args.frames or 2 * B
-        env, st = collect_states(args.task, n)
-        t0 = time.perf_counter()
-        ren = masks.ArmMaskRenderer(env.model, args.camera, R, batch_size=B, mesh_cell=cell,
-                                    kinematics=args.kinematics, precompute_triangles=pre)
-        terms = "precomputed" if ren.precompute_triangles else "fused"
+        env, st = collect_states(args.task, n)  # one set of states and one GL reference per size
         kw = dict(mocap_pos=st["mocap_pos"], mocap_quat=st["mocap_quat"], body_pos=env.model.body_pos,
                   body_quat=env.model.body_quat, site_xpos=st["site_xpos"])
-        print(f"rays {R}, batch {B}, triangle terms {terms}: {ren.num_triangles} triangles in chunks "
-              f"of {ren.chunk}; compiling + first batch", flush=True)
-        ren.render(st["qpos"][:B], **{k: (v[:B] if k in ("mocap_pos", "mocap_quat", "site_xpos") else v)
-                                      for k, v in kw.items()})
-        compile_s = time.perf_counter() - t0
-        t = time.perf_counter()
-        got = ren.render(st["qpos"], **kw)
-        ray_ps = n / (time.perf_counter() - t)
-        # lowered again only for its size, after the timings (it is not the jit's cached program)
-        hlo_mchars = len(ren.lower().as_text()) / 1e6
-        print(f"rays {R}: {ray_ps:.1f} masks/s (batch {B}, {ren.num_triangles}, chunk {ren.chunk}; "
-              f"StableHLO {hlo_mchars:.2f}M chars)", flush=True)
-        gl_ps = full = grid = float("nan")
+        ref, gl_ps = None, float("nan")
         if not args.no_gl:
             try:
                 ref, gl_ps = gl_masks(env, st, R, args.camera)
+            except Exception as e:  # noqa: BLE001
+                print(f"GL segmentation unavailable: {e!r}")
+        for pre in modes:
+            t0 = time.perf_counter()
+            ren = masks.ArmMaskRenderer(env.model, args.camera, R, batch_size=B, mesh_cell=cell,
+                                        kinematics=args.kinematics, precompute_triangles=pre)
+            terms = "precomputed" if ren.precompute_triangles else "fused"
+            print(f"rays {R}, batch {B}, triangle terms {terms}: {ren.num_triangles} triangles in chunks "
+                  f"of {ren.chunk}; compiling + first batch", flush=True)
+            ren.render(st["qpos"][:B], **{k: (v[:B] if k in ("mocap_pos", "mocap_quat", "site_xpos") else v)
+                                          for k, v in kw.items()})
+            compile_s = time.perf_counter() - t0
+            t = time.perf_counter()
+            got = ren.render(st["qpos"], **kw)
+            ray_ps = n / (time.perf_counter() - t)
+            # lowered again only for its size, after the timings (it is not the jit's cached program)
+            hlo_mchars = len(ren.lower().as_text()) / 1e6
+            print(f"rays {R}: {ray_ps:.1f} masks/s (batch {B}, {ren.num_triangles}, chunk {ren.chunk}; "
+                  f"StableHLO {hlo_mchars:.2f}M chars)", flush=True)
+            full = grid = float("nan")
+            if ref is not None:
                 full = masks.iou(got, ref)
                 if R % 16 == 0:
                     grid = masks.soft_iou(masks.area_fractions(got, 16), masks.area_fractions(ref, 16))
-            except Exception as e:  # noqa: BLE001
-                print(f"GL segmentation unavailable: {e!r}")
+            total_masks = 6 * 25 * 176
+            est = 6 * 25 * 1.05 * ep_s / max(1, args.workers) + total_masks / ray_ps
+            rows.append((device, R, B, terms, compile_s, ray_ps, gl_ps, full, grid, est / 60))
+            if len(rows) < len(rays) * len(modes):
+                print_table(rows)  # partial table, in case a time limit stops the next size
         env.close()
-        total_masks = 6 * 25 * 176
-        est = 6 * 25 * 1.05 * ep_s / max(1, args.workers) + total_masks / ray_ps
-        rows.append((device, R, B, terms, compile_s, ray_ps, gl_ps, full, grid, est / 60))
-        if len(rows) < len(rays) * len(modes):
-            print_table(rows)  # partial table, in case a time limit stops the next size
 
     if args.loader:
         from mw_jax.config import load_config
