@@ -359,12 +359,16 @@ def task_seed_list(policy, task: str, episodes: int, seed_set: str = "eval") -> 
 
 def run_task(policy, pool: EnvPool, task: str, *, episodes: int, max_steps: int, execute_steps: int,
              video: int = 0, video_dir: pathlib.Path | None = None, video_format: str = "gif",
-             seed: int = 0, progress: bool = True, seed_set: str = "eval") -> tuple[list[dict], list[str]]:
-    """All episodes of one task -> (episode records, written video paths)."""
+             seed: int = 0, progress: bool = True,
+             task_seeds: Sequence[int] | None = None) -> tuple[list[dict], list[str]]:
+    """All episodes of one task -> (episode records, written video paths).
+
+    ``task_seeds``: the episodes' layout seeds (default: ``seeds.eval_seeds(task, episodes)``).
+    """
     import jax
     from tqdm import tqdm
 
-    task_seeds = task_seed_list(policy, task, episodes, seed_set)
+    task_seeds = seeds.eval_seeds(task, episodes) if task_seeds is None else list(task_seeds)
     manifest = policy.manifest
     first = pool.reset(task, task_seeds, image_size=int(manifest["image_size"]), camera=str(manifest["camera"]),
                        shadows=bool(manifest.get("shadows", False)), max_steps=int(max_steps))
@@ -530,8 +534,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
         raise ExportError(f"execute_steps must be in 1..{H} (the action chunk length), got {execute_steps}")
     if episodes < 1 or max_steps < 1:
         raise ExportError("episodes and max_steps must be >= 1")
-    if seed_set not in SEED_SETS:
-        raise ExportError(f"seed_set must be one of {SEED_SETS}, got {seed_set!r}")
+    seed_lists = {t: task_seed_list(policy, t, episodes, seed_set) for t in tasks}  # refuses bad input
     out = pathlib.Path(out_dir) if out_dir is not None else default_out_dir(policy)
     out.mkdir(parents=True, exist_ok=True)
     video_dir = out / "videos" if video > 0 else None
@@ -542,7 +545,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
         "seeds": ("mw_jax.seeds.eval_seeds(task, episodes)" if seed_set == "eval" else
                   "the first `episodes` training demonstrations' seeds of each task (seed_set='train')"),
         "seed_set": seed_set,
-        "seed_lists": {t: task_seed_list(policy, t, episodes, seed_set) for t in tasks},
+        "seed_lists": seed_lists,
         "camera": policy.manifest["camera"], "image_size": int(policy.manifest["image_size"]),
         "shadows": bool(policy.manifest.get("shadows", False)),
         "rotate_180": envs.is_corner_camera(policy.manifest["camera"]),
@@ -565,7 +568,7 @@ def evaluate(policy, *, tasks: Sequence[str] | None = None, episodes: int | None
             t = time.perf_counter()
             recs, vids = run_task(policy, pool, task, episodes=episodes, max_steps=max_steps,
                                   execute_steps=execute_steps, video=video, video_dir=video_dir,
-                                  video_format=video_format, seed=seed, progress=progress, seed_set=seed_set)
+                                  video_format=video_format, seed=seed, progress=progress, task_seeds=seed_lists[task])
             task_times[task] = round(time.perf_counter() - t, 2)
             records.extend(recs)
             videos.extend(vids)

@@ -66,11 +66,10 @@ if [[ " $phases " == *" train "* ]]; then
   reserve=${EVAL_RESERVE:-150}; [[ -n "${EVAL_RESERVE:-}" || " $phases " == *" eval "* ]] || reserve=10
   train_timeout=$(phase_timeout "${TRAIN_TIMEOUT:-}" "$reserve" 30 training) || exit 1
   echo "training: timeout ${train_timeout}s (0: none)"
-  start_flag=--overwrite
-  if [ "${RESUME:-0}" = 1 ]; then start_flag=--resume; fi
+  start_flag=--overwrite; [ "${RESUME:-0}" = 1 ] && start_flag=--resume
   pids=()
   for v in $variants; do
-    [ "${RESUME:-0}" = 1 ] || : > $root/$v.train.log  # a fresh run starts a fresh log
+    [ $start_flag = --resume ] || : > $root/$v.train.log  # a fresh run starts a fresh log
     XLA_PYTHON_CLIENT_MEM_FRACTION=$frac timeout $train_timeout $py train.py --config $config:$v --workdir $root/$v \
       $start_flag --no-progress --no-datagen train.steps=$steps "$@" >> $root/$v.train.log 2>&1 &
     pids+=($!)
