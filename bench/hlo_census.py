@@ -94,10 +94,6 @@ def lower_step_text(config: str, overrides: list[str], remat: str, batch: int) -
     return ts.step.lower(ts.abstract_state(), batch_shapes).as_text()
 
 
-def _config_path(name: str) -> str:
-    return name if name.endswith(".py") else f"configs/{name}.py"
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default="full", help="config name or path")
@@ -110,7 +106,7 @@ def main(argv=None) -> int:
     totals = []
     unit, scale = "TFLOP", 1e12
     for remat in args.remat.split(","):
-        c = census(lower_step_text(_config_path(args.config), args.overrides, remat, args.batch))
+        c = census(lower_step_text(args.config, args.overrides, remat, args.batch))
         if not totals and c["flops"] < 1e12:  # small configs: GFLOP (the unit is fixed after the first)
             unit, scale = "GFLOP", 1e9
         print(f"\n## remat={remat}: {c['flops'] / scale:.2f} {unit} of dots per step (batch {args.batch})")
