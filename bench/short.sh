@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # What the GPU runs so far still lack, for a short GPU lease, most wanted first, so a lease that
-# ends early still returns the first parts (~650 s in all, by the parts' times so far; the part
-# timeouts add up to 760 s, so one 10-minute call may cut the last part or two):
+# ends early still returns the first parts (~800 s in all, by the parts' times so far; the part
+# timeouts add up to 910 s, so one 10-minute call cuts the last parts: pick them with SHORT_PARTS):
 #   1. masks: arm masks (bench/masks.py defaults: 64 and 224 rays against MuJoCo GL on the same
 #      machine; the precomputed-triangle kernel, new since the 4-minute compile of session 6);
 #      first because it is what issue #4 still lacks
 #   2. cudnn: the full-size train step, remat=dots, with the ViT's attention through cuDNN
 #      (model.vision.attention_impl=cudnn, odd length padded since session 6) and a 2-step profile
+#   2b. pallas: the same step with JAX's Pallas (Triton) flash attention in the ViT
+#      (model.vision.attention_impl=pallas, eighth session), the fallback should cuDNN refuse again
 #   3. graphs: policy latency with cuDNN attention and XLA command buffers (CUDA graphs) also
 #      around while loops (--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL), batch 1 and 25
 #   4. unscanned: policy latency with cuDNN attention and the towers unrolled
@@ -19,7 +21,7 @@
 # its own timeout; the logs are packed into $OUT/short.tgz every 10 s, so a lease cut short
 # still returns what had finished.
 #
-#   OUT=dir bash bench/short.sh          # SHORT_PARTS="masks cudnn graphs unscanned step latency" picks parts
+#   OUT=dir bash bench/short.sh          # SHORT_PARTS="masks cudnn pallas graphs unscanned step latency" picks parts
 # CPU smoke test: SHORT_CONFIG=configs/tiny.py SHORT_BATCH=2 SHORT_LAT_BATCH=1,2 \
 #   SHORT_MASKS_ARGS="--rays 16 --batch 8 --frames 8 --workers 1" bash bench/short.sh
 # (on a CPU the cudnn parts refuse the float32 tiny config by name, as they should)
@@ -30,7 +32,7 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 PY=${PYTHON:-python3}
 S=$(mktemp -d /tmp/mw_short.XXXXXX)
 OUT=${OUT:-$S}
-PARTS=${SHORT_PARTS:-masks cudnn graphs unscanned step latency}
+PARTS=${SHORT_PARTS:-masks cudnn pallas graphs unscanned step latency}
 CONFIG=${SHORT_CONFIG:-configs/full.py}
 B=${SHORT_BATCH:-16}
 want() { [[ " $PARTS " == *" $1 "* ]]; }
@@ -47,6 +49,8 @@ parts() {
   want masks && part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-}
   want cudnn && part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn
+  want pallas && part train_step_pallas 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+    --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=pallas
   want graphs && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
     part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
     --iters 30 --param-dtype bfloat16 --json "$S/latency_graphs.json" model.vision.attention_impl=cudnn
@@ -62,7 +66,7 @@ parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
 tar czf "$OUT/short.tgz" -C "$S" .
 cat "$S/machine.txt"
-for f in masks train_step_cudnn latency_graphs latency_unscanned train_step latency_cudnn; do
+for f in masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done

@@ -47,7 +47,9 @@ class VisionConfig:
     layer_scale_init: float = 0.1
     # jax.nn.dot_product_attention's implementation for the ViT's 1025-token self-attention:
     # None = JAX's choice (XLA today), "xla", or "cudnn" (fused flash attention on NVIDIA
-    # GPUs; bf16/fp16 compute only). Not a checkpoint property: --init-from keeps it.
+    # GPUs; bf16/fp16 compute only), or "pallas" (JAX's Pallas/Triton flash attention,
+    # mw_jax.vision.pallas_self_attention; one device per replica). Not a checkpoint
+    # property: --init-from keeps it.
     attention_impl: str | None = None
 
     @property
@@ -257,8 +259,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.dit.condition must be prefix, add or cross, got {m.dit.condition!r}")
     if m.dit.condition == "add" and m.aimg.num_queries != m.action_horizon:
         raise ConfigError("model.dit.condition='add' needs model.aimg.num_queries == model.action_horizon")
-    if m.vision.attention_impl not in (None, "xla", "cudnn"):
-        raise ConfigError(f"model.vision.attention_impl must be none, 'xla' or 'cudnn', got {m.vision.attention_impl!r}")
+    if m.vision.attention_impl not in (None, "xla", "cudnn", "pallas"):
+        raise ConfigError("model.vision.attention_impl must be none, 'xla', 'cudnn' or 'pallas', "
+                          f"got {m.vision.attention_impl!r}")
     if m.vision.attention_impl == "cudnn" and m.dtype == "float32":
         raise ConfigError("model.vision.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
     if m.vision.image_size % m.vision.patch_size:

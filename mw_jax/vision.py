@@ -113,6 +113,8 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
     through ``key_value_seq_lengths`` and the padded query row dropped: the result equals the
     unpadded attention (tests/test_attention_impl.py checks values and gradients).
     """
+    if implementation == "pallas":
+        return pallas_self_attention(q, k, v, scale)
     if pad_odd is None:
         pad_odd = implementation == "cudnn"
     b, t = q.shape[:2]
@@ -123,6 +125,45 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
     lengths = jnp.full((b,), t, jnp.int32)
     o = jax.nn.dot_product_attention(qp, kp, vp, scale=scale, key_value_seq_lengths=lengths,
                                      implementation=implementation)
+    return o[:, :t]
+
+
+# Block sizes of the Pallas (Triton) flash attention: forward 64 x 64, backward 32 x 32 tiles;
+# the sequence is padded to a multiple of PALLAS_BLOCK (1025 -> 1088 at 448 px).
+PALLAS_BLOCK = 64
+
+
+def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, interpret: bool | None = None):
+    """Bidirectional flash attention through JAX's Pallas GPU kernel (Triton); q, k, v
+    (B, T, H, Dh) -> (B, T, H, Dh).
+
+    The fallback to cuDNN for the ViT's long sequence (``model.vision.attention_impl=pallas``):
+    it fuses QK^T, the softmax and PV without materialising the T x T scores, forward and
+    backward (``jax.experimental.pallas.ops.gpu.attention.mha``, a custom VJP). The kernel tiles
+    the sequence in blocks, so T is padded to a multiple of ``block`` and the padding is kept
+    out of every real query's softmax by segment ids (real tokens 1, padding 0); the padded
+    query rows are dropped. ``interpret`` (default: on a CPU backend) runs the same kernel
+    through the Pallas interpreter, which is how the CPU tests check it. The kernel has no
+    SPMD partitioning rule: under a multi-device mesh XLA gathers its operands, so it is meant
+    for one device per model replica.
+    """
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # jax points to tokamax, not a dependency here
+        from jax.experimental.pallas.ops.gpu import attention as pallas_attention
+
+    if interpret is None:
+        interpret = jax.default_backend() == "cpu"
+    b, t = q.shape[:2]
+    tp = -(-t // block) * block
+    pad = ((0, 0), (0, tp - t), (0, 0), (0, 0))
+    qp, kp, vp = (jnp.pad(a, pad) for a in (q, k, v))
+    segments = jnp.broadcast_to((jnp.arange(tp) < t).astype(jnp.int32), (b, tp))
+    bwd = min(32, block)
+    sizes = pallas_attention.BlockSizes(block_q=block, block_k=block, block_q_dkv=bwd, block_kv_dkv=bwd,
+                                        block_q_dq=bwd, block_kv_dq=bwd)
+    o = pallas_attention.mha(qp, kp, vp, segments, sm_scale=scale, block_sizes=sizes, interpret=interpret)
     return o[:, :t]
 
 

@@ -37,9 +37,10 @@ def test_cudnn_setting_reaches_jax():
 @pytest.mark.gpu
 @pytest.mark.skipif(not ON_GPU, reason="needs a CUDA device")
 @pytest.mark.parametrize("scan", [False, True])
-def test_cudnn_attention_matches_xla_forward_and_grads(scan):
+@pytest.mark.parametrize("impl", ["cudnn", "pallas"])
+def test_fused_attention_matches_xla_forward_and_grads(impl, scan):
     xla, cfg = _vit("xla", scan=scan)
-    cud, _ = _vit("cudnn", scan=scan)
+    cud, _ = _vit(impl, scan=scan)
     x = jax.random.uniform(jax.random.key(1), (2, cfg.image_size, cfg.image_size, 3))
     params = xla.init(jax.random.key(0), x)
 
@@ -95,3 +96,49 @@ def test_padding_without_the_mask_would_differ():
     unmasked = jax.nn.dot_product_attention(*(jnp.pad(a, pad) for a in (q, k, v)), scale=8 ** -0.5)[:, :17]
     plain = jax.nn.dot_product_attention(q, k, v, scale=8 ** -0.5)
     assert float(jnp.max(jnp.abs(unmasked - plain))) > 1e-3
+
+
+@pytest.mark.parametrize("t", [17, 64])
+def test_pallas_flash_attention_equals_xla(t):
+    """The Pallas flash-attention path (model.vision.attention_impl=pallas; on CPU through the
+    Pallas interpreter, on a GPU compiled by Triton) pads T to its block multiple and masks the
+    padding by segment ids: values and gradients equal XLA's attention. Block 16 keeps the
+    interpreter fast; the padding logic is the same at the default 64."""
+    from mw_jax.vision import pallas_self_attention
+
+    keys = jax.random.split(jax.random.key(5), 4)
+    q, k, v = (jax.random.normal(kk, (2, t, 2, 16), jnp.float32) for kk in keys[:3])
+    w = jax.random.normal(keys[3], (2, t, 2, 16), jnp.float32)
+    scale = 16 ** -0.5
+
+    def loss(fn, q, k, v):
+        return jnp.sum(fn(q, k, v) * w)
+
+    xla = lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale)  # noqa: E731
+    pal = lambda q, k, v: pallas_self_attention(q, k, v, scale, block=16)  # noqa: E731
+    ref = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2))(q, k, v)
+    got = jax.jit(jax.value_and_grad(lambda *a: loss(pal, *a), argnums=(0, 1, 2)))(q, k, v)
+    np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5, atol=1e-5)
+    for a, b in zip(ref[1], got[1]):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
+    if t % 16:  # the check can fail: without the segment mask the padded keys enter the softmax
+        from jax.experimental.pallas.ops.gpu import attention as pa
+
+        tp = 32
+        padded = [jnp.pad(a, ((0, 0), (0, tp - t), (0, 0), (0, 0))) for a in (q, k, v)]
+        sizes = pa.BlockSizes(block_q=16, block_k=16, block_q_dkv=16, block_kv_dkv=16, block_q_dq=16, block_kv_dq=16)
+        unmasked = pa.mha(*padded, None, sm_scale=scale, block_sizes=sizes, interpret=True)[:, :t]
+        assert float(jnp.max(jnp.abs(unmasked - xla(q, k, v)))) > 1e-3
+
+
+def test_pallas_setting_runs_the_scanned_rematerialised_vit():
+    """attention_impl='pallas' reaches the ViT inside nn.scan and remat: the tower's output equals
+    the XLA tower's on the same parameters (float32, tiny config)."""
+    xla, cfg = _vit("xla", dtype=jnp.float32, scan=True)
+    pal, _ = _vit("pallas", dtype=jnp.float32, scan=True)
+    x = jax.random.uniform(jax.random.key(2), (2, cfg.image_size, cfg.image_size, 3))
+    params = xla.init(jax.random.key(0), x)
+    np.testing.assert_allclose(np.asarray(jax.jit(pal.apply)(params, x)), np.asarray(xla.apply(params, x)),
+                               rtol=1e-4, atol=1e-5)
+    with pytest.raises(Exception, match="attention_impl must be"):
+        load_config("tiny", ["model.vision.attention_impl=flash"])
