@@ -76,7 +76,6 @@ def evaluate_open_loop(policy, dataset, frames: dict[str, list[tuple[int, int]]]
     preds, targets, means, holds = {}, {}, {}, {}
     calls = 0
     for task, items in frames.items():
-        eps = sorted({ep for ep, _ in items})
         task_actions = np.concatenate([dataset.arrays(i)["actions"] for i, e in enumerate(dataset.episodes)
                                        if e["task"] == task])
         mean_action = task_actions.mean(0)
@@ -94,7 +93,6 @@ def evaluate_open_loop(policy, dataset, frames: dict[str, list[tuple[int, int]]]
         preds[task], targets[task] = np.concatenate(tp), np.stack(tt)
         holds[task] = np.stack(th)
         means[task] = np.broadcast_to(mean_action, targets[task].shape)
-        del eps
     out = {}
     for task in frames:
         out[task] = {"policy": errors(preds[task], targets[task]),
