@@ -69,38 +69,51 @@ def pick_frames(dataset, tasks: Sequence[str], per_task: int, seed: int) -> dict
 
 
 def evaluate_open_loop(policy, dataset, frames: dict[str, list[tuple[int, int]]], batch: int = 32,
-                       seed: int = 0) -> dict[str, dict[str, dict[str, float]]]:
-    """{task: {"policy"|"task mean"|"hold a_{t-1}": errors}} and "all" pooled over tasks."""
+                       seed: int = 0, samples: int = 1) -> dict[str, dict[str, dict[str, float]]]:
+    """{task: {"policy"|"task mean"|"hold a_{t-1}": errors}} and "all" pooled over tasks.
+
+    With ``samples`` > 1 the policy draws that many chunks per frame (independent noise): "policy"
+    scores the first draw, as the evaluation acts, and "policy, mean of K" their average, which
+    removes the sampling spread and leaves the bias of the learned distribution.
+    """
     H = policy.cfg.model.action_horizon
     P = policy.cfg.model.proprio_dim
-    preds, targets, means, holds = {}, {}, {}, {}
+    preds, avgs, targets, means, holds = {}, {}, {}, {}, {}
     calls = 0
     for task, items in frames.items():
         task_actions = np.concatenate([dataset.arrays(i)["actions"] for i, e in enumerate(dataset.episodes)
                                        if e["task"] == task])
         mean_action = task_actions.mean(0)
-        tp, tt, th = [], [], []
+        tp, ta, tt, th = [], [], [], []
         for s in range(0, len(items), batch):
             part = items[s:s + batch]
             images = np.stack([dataset.image(ep, t) for ep, t in part])
             proprio = np.stack([dataset.arrays(ep)["proprio"][t, :P] for ep, t in part])
             instr = [dataset.episodes[ep]["instruction"] for ep, _ in part]
-            actions, _ = policy.act_raw(images, instr, proprio, rng=seed * 100003 + calls, pad_to=batch)
-            calls += 1
-            tp.append(actions[:, :H])
+            draws = []
+            for _ in range(samples):
+                actions, _ = policy.act_raw(images, instr, proprio, rng=seed * 100003 + calls, pad_to=batch)
+                calls += 1
+                draws.append(actions[:, :H])
+            tp.append(draws[0])
+            ta.append(np.mean(draws, axis=0))
             tt.extend(chunk_targets(dataset.arrays(ep)["actions"], t, H) for ep, t in part)
             th.extend(hold_previous(dataset.arrays(ep)["actions"], t, H) for ep, t in part)
-        preds[task], targets[task] = np.concatenate(tp), np.stack(tt)
+        preds[task], avgs[task], targets[task] = np.concatenate(tp), np.concatenate(ta), np.stack(tt)
         holds[task] = np.stack(th)
         means[task] = np.broadcast_to(mean_action, targets[task].shape)
-    out = {}
-    for task in frames:
-        out[task] = {"policy": errors(preds[task], targets[task]),
-                     "task mean": errors(means[task], targets[task]),
-                     "hold a_{t-1}": errors(holds[task], targets[task])}
     cat = lambda d: np.concatenate([d[t] for t in frames])  # noqa: E731
-    out["all"] = {"policy": errors(cat(preds), cat(targets)), "task mean": errors(cat(means), cat(targets)),
-                  "hold a_{t-1}": errors(cat(holds), cat(targets))}
+    groups = {task: (lambda d, task=task: d[task]) for task in frames}
+    groups["all"] = cat
+    out = {}
+    for name, get in groups.items():
+        target = get(targets)
+        row = {"policy": errors(get(preds), target)}
+        if samples > 1:
+            row[f"policy, mean of {samples}"] = errors(get(avgs), target)
+        row["task mean"] = errors(get(means), target)
+        row["hold a_{t-1}"] = errors(get(holds), target)
+        out[name] = row
     return out
 
 
@@ -120,6 +133,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", default=None, help="dataset dir (default: the one recorded in the checkpoint)")
     ap.add_argument("--frames", type=int, default=256, help="frames per task (default 256)")
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--samples", type=int, default=1,
+                    help="chunks drawn per frame; > 1 adds the score of their mean (default 1)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tasks", default=None, help="comma-separated (default: the policy's tasks)")
     ap.add_argument("--json", default=None, help="write the result here")
@@ -148,14 +163,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     tasks = args.tasks.split(",") if args.tasks else policy.tasks
     frames = pick_frames(dataset, tasks, args.frames, args.seed)
-    result = evaluate_open_loop(policy, dataset, frames, batch=args.batch, seed=args.seed)
+    if args.samples < 1:
+        print(f"open_loop: error: --samples must be >= 1, got {args.samples}", file=sys.stderr)
+        return 2
+    result = evaluate_open_loop(policy, dataset, frames, batch=args.batch, seed=args.seed, samples=args.samples)
     print(f"{policy.name}: step {policy.metadata.get('step')}, {sum(map(len, frames.values()))} training frames "
           f"of {data}, {policy.cfg.model.action_horizon}-step chunks, "
           f"{policy.num_denoise_steps} denoising steps")
     print(table(result))
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps({"checkpoint": str(args.checkpoint), "step": policy.metadata.get("step"),
-                                                       "frames_per_task": args.frames, "data": str(data),
+                                                       "frames_per_task": args.frames, "samples": args.samples,
+                                                       "data": str(data),
                                                        "result": result}, indent=1))
     return 0
 

@@ -68,8 +68,8 @@ def test_oracle_scores_zero_and_a_shifted_one_does_not(tiny):
     cfg, ds = tiny
     frames = open_loop.pick_frames(ds, ["pick-place", "hand-insert"], per_task=8, seed=0)
     assert all(len(v) == 8 for v in frames.values())
-    exact = open_loop.evaluate_open_loop(_Oracle(cfg, ds), ds, frames, batch=5)
-    assert exact["all"]["policy"]["mse"] == 0.0
+    exact = open_loop.evaluate_open_loop(_Oracle(cfg, ds), ds, frames, batch=5, samples=2)
+    assert exact["all"]["policy"]["mse"] == 0.0 == exact["all"]["policy, mean of 2"]["mse"]
     shifted = open_loop.evaluate_open_loop(_Oracle(cfg, ds, shift=1), ds, frames, batch=5)
     assert shifted["all"]["policy"]["mse"] > 0.0
     # the references do not depend on the predictor
@@ -88,11 +88,14 @@ def test_cli_on_a_real_checkpoint(tiny, tmp_path, capsys):
         "dataset": {"path": str(ds.path), "manifest": ds.manifest}})
     ck.close()
     out = tmp_path / "ol.json"
-    assert open_loop.main([str(run), "--frames", "4", "--batch", "4", "--json", str(out)]) == 0
+    assert open_loop.main([str(run), "--frames", "4", "--batch", "4", "--samples", "3", "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| all | policy |" in printed and "hold a_{t-1}" in printed
     res = json.loads(out.read_text())["result"]
     assert set(res) == {"pick-place", "hand-insert", "all"}
-    assert np.isfinite(res["all"]["policy"]["mse"])
+    one, mean3 = res["all"]["policy"]["mse"], res["all"]["policy, mean of 3"]["mse"]
+    assert np.isfinite(one) and np.isfinite(mean3) and one != mean3  # the draws differ: the noise is not reused
+    assert open_loop.main([str(run), "--samples", "0"]) == 2
+    assert "--samples must be >= 1" in capsys.readouterr().err
     assert open_loop.main([str(run), "--data", str(tmp_path / "none")]) == 2
     assert "missing manifest.json" in capsys.readouterr().err
