@@ -143,9 +143,10 @@ def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, inte
     the sequence in blocks, so T is padded to a multiple of ``block`` and the padding is kept
     out of every real query's softmax by segment ids (real tokens 1, padding 0); the padded
     query rows are dropped. ``interpret`` (default: on a CPU backend) runs the same kernel
-    through the Pallas interpreter, which is how the CPU tests check it. The kernel has no
-    SPMD partitioning rule: under a multi-device mesh XLA gathers its operands, so it is meant
-    for one device per model replica.
+    through the Pallas interpreter, which is how the CPU tests check it. On a GPU the kernel
+    is a custom call with no SPMD partitioning rule (mw_jax registers none), so under a mesh
+    that shards the batch XLA may replicate its operands; it is meant for one device per model
+    replica (not measured on several GPUs).
     """
     import warnings
 
