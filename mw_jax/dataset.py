@@ -129,6 +129,12 @@ class MetaWorldDataset:
         return cache[ep]
 
 
+def action_chunk(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:
+    """actions (T, A), frame t -> (horizon, A): a_t..a_{t+horizon-1}, past the episode end the
+    last action repeated (the loader's training target)."""
+    return actions[np.minimum(np.arange(t, t + horizon), len(actions) - 1)]
+
+
 def _sample_indices(n: int, seed: int, shard_index: int, shard_count: int, skip: int = 0) -> Iterator[int]:
     """This shard's sample stream: epoch permutations of [0, n), ``skip`` samples dropped."""
     per_epoch = len(range(shard_index, n, shard_count))
@@ -216,7 +222,7 @@ def make_loader(dataset: MetaWorldDataset, cfg, batch_size: int, seed: int = 0,
             ids, mask = prompts[dataset.episodes[ep]["instruction"]]
             out["tokens"][b], out["token_mask"][b] = ids, mask
             out["proprio"][b] = (arr["proprio"][t, :P] - stats["mean"]) / stats["std"]
-            out["actions"][b] = arr["actions"][np.minimum(np.arange(t, t + H), T - 1)]
+            out["actions"][b] = action_chunk(arr["actions"], t, H)
             out["motion_target"][b] = mu_all[ep][np.minimum(np.arange(t + 1, t + 1 + Hq), T)]
             if with_index:
                 out["episode"][b], out["t"][b] = ep, t

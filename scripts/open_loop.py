@@ -33,11 +33,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-
-def chunk_targets(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:
-    """actions (T, A), frame t -> (horizon, A): a_t..a_{t+horizon-1}, the last action repeated."""
-    T = len(actions)
-    return actions[np.minimum(np.arange(t, t + horizon), T - 1)]
+from mw_jax.dataset import action_chunk as chunk_targets  # noqa: E402  (the loader's target: a_t..a_t+H-1)
 
 
 def hold_previous(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:
@@ -102,17 +98,15 @@ def evaluate_open_loop(policy, dataset, frames: dict[str, list[tuple[int, int]]]
         preds[task], avgs[task], targets[task] = np.concatenate(tp), np.concatenate(ta), np.stack(tt)
         holds[task] = np.stack(th)
         means[task] = np.broadcast_to(mean_action, targets[task].shape)
-    cat = lambda d: np.concatenate([d[t] for t in frames])  # noqa: E731
-    groups = {task: (lambda d, task=task: d[task]) for task in frames}
-    groups["all"] = cat
+    for d in (preds, avgs, targets, means, holds):
+        d["all"] = np.concatenate([d[t] for t in frames])
     out = {}
-    for name, get in groups.items():
-        target = get(targets)
-        row = {"policy": errors(get(preds), target)}
+    for name in targets:
+        row = {"policy": errors(preds[name], targets[name])}
         if samples > 1:
-            row[f"policy, mean of {samples}"] = errors(get(avgs), target)
-        row["task mean"] = errors(get(means), target)
-        row["hold a_{t-1}"] = errors(get(holds), target)
+            row[f"policy, mean of {samples}"] = errors(avgs[name], targets[name])
+        row["task mean"] = errors(means[name], targets[name])
+        row["hold a_{t-1}"] = errors(holds[name], targets[name])
         out[name] = row
     return out
 
@@ -139,6 +133,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--tasks", default=None, help="comma-separated (default: the policy's tasks)")
     ap.add_argument("--json", default=None, help="write the result here")
     args = ap.parse_args(argv)
+    if args.samples < 1:
+        print(f"open_loop: error: --samples must be >= 1, got {args.samples}", file=sys.stderr)
+        return 2
 
     from mw_jax import export
     from mw_jax.dataset import DatasetError, MetaWorldDataset
@@ -163,9 +160,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     tasks = args.tasks.split(",") if args.tasks else policy.tasks
     frames = pick_frames(dataset, tasks, args.frames, args.seed)
-    if args.samples < 1:
-        print(f"open_loop: error: --samples must be >= 1, got {args.samples}", file=sys.stderr)
-        return 2
     result = evaluate_open_loop(policy, dataset, frames, batch=args.batch, seed=args.seed, samples=args.samples)
     print(f"{policy.name}: step {policy.metadata.get('step')}, {sum(map(len, frames.values()))} training frames "
           f"of {data}, {policy.cfg.model.action_horizon}-step chunks, "
