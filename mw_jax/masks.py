@@ -427,6 +427,15 @@ def _pad_chunks(tris: np.ndarray, elem: np.ndarray, chunk: int):
     return tris.reshape(-1, chunk, 3, 3), elem.reshape(-1, chunk)
 
 
+# XLA options of the jitted batch render. GPU autotuning off: with it on, XLA's GPU backend
+# autotuned the (ray, triangle) min-reduction fusion for minutes ("Very slow compile" on
+# "input_reduce_fusion"; > 150 s at 64 rays x batch 256, precomputed or fused terms, H100,
+# 2026-12-16); off, it compiled in 2.7 s and rendered 1449 masks/s
+# (bench/mask_compile_sweep.sh, docs/DATA.md). The option exists on every backend; only the GPU
+# one autotunes.
+RENDER_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
+
+
 class ArmMaskRenderer:
     """Batched arm masks of one MuJoCo model seen from ``camera`` at ``resolution`` rays.
 
@@ -452,12 +461,16 @@ class ArmMaskRenderer:
       precompute_triangles: compute every triangle's ray-independent terms before the
         chunk scan instead of inside it (default: on for accelerators, off on CPU; see
         ``nearest`` below). The masks are the same either way.
+      compiler_options: XLA options for the jitted batch render (default
+        :data:`RENDER_COMPILER_OPTIONS`: GPU autotuning off, without which the H100 spent
+        minutes compiling it); ``{}`` compiles with XLA's defaults.
     """
 
     def __init__(self, model, camera: str = "corner4", resolution: int = 64, batch_size: int = 32,
                  max_elements: int | None = None, include_head: bool = False,
                  rotate: bool | None = None, mesh_cell: float | str = 0.0,
-                 kinematics: str = "jax", precompute_triangles: bool | None = None):
+                 kinematics: str = "jax", precompute_triangles: bool | None = None,
+                 compiler_options: dict | None = None):
         import jax
         import jax.numpy as jnp
         import mujoco
@@ -613,7 +626,9 @@ class ArmMaskRenderer:
             return mask
 
         self._kin = jax.jit(jax.vmap(kin))
-        self._render_batch = jax.jit(jax.vmap(one_frame, in_axes=(0, 0, 0, 0, 0, 0, None, None)))
+        self.compiler_options = dict(RENDER_COMPILER_OPTIONS if compiler_options is None else compiler_options)
+        self._render_batch = jax.jit(jax.vmap(one_frame, in_axes=(0, 0, 0, 0, 0, 0, None, None)),
+                                     compiler_options=self.compiler_options)
         self._jnp = jnp
 
     # ------------------------------------------------------------------ inputs

@@ -203,3 +203,20 @@ def test_precomputed_triangle_terms_give_the_same_masks():
     a, b = fused.render(*frames), pre.render(*frames)
     assert a.shape == (6, 24, 24) and a.any()
     np.testing.assert_array_equal(b, a)
+
+
+def test_render_compiler_options_reach_the_compiler():
+    """The batch render is compiled with the renderer's XLA options (default: GPU autotuning
+    off, which took the H100's compile of the reduction from > 150 s to 2.7 s). They must reach
+    XLA, both through ``render`` and through ``lower().compile()``: an option name XLA does not
+    know is refused by name, and the default and XLA-default renders agree."""
+    r = masks.renderer_for_task("pick-place", resolution=16, batch_size=2)
+    assert r.compiler_options == masks.RENDER_COMPILER_OPTIONS
+    bad = masks.renderer_for_task("pick-place", resolution=16, batch_size=2,
+                                  compiler_options={"xla_no_such_option_here": 0})
+    with pytest.raises(Exception, match="xla_no_such_option_here"):
+        bad.render(bad.model.qpos0)
+    with pytest.raises(Exception, match="xla_no_such_option_here"):
+        bad.lower().compile()
+    plain = masks.renderer_for_task("pick-place", resolution=16, batch_size=2, compiler_options={})
+    np.testing.assert_array_equal(r.render(r.model.qpos0), plain.render(plain.model.qpos0))
