@@ -17,6 +17,8 @@
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows)
+# Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md);
+# unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
 # No PyTorch peer (its rows are in docs/PERFORMANCE.md from the suite runs). Each part under
 # its own timeout; the logs are packed into $OUT/short.tgz every 10 s, so a lease cut short
 # still returns what had finished.
@@ -54,7 +56,7 @@ parts() {
   want graphs && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
     part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
     --iters 30 --param-dtype bfloat16 --json "$S/latency_graphs.json" model.vision.attention_impl=cudnn
-  want unscanned && part latency_unscanned 120 "$PY" bench/policy_latency.py --config "$CONFIG" \
+  want unscanned && part latency_unscanned "${SHORT_UNSCANNED_TIMEOUT:-300}" "$PY" bench/policy_latency.py --config "$CONFIG" \
     --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --json "$S/latency_unscanned.json" \
     model.vision.attention_impl=cudnn model.scan_layers=false
   want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
