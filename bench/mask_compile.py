@@ -10,7 +10,8 @@ their own timeouts and see which setting the compile time follows:
 H100 took > 150 s; without it the renderer's own options apply (masks.RENDER_COMPILER_OPTIONS).
 
 Prints one line ``MASK_COMPILE {json}`` with the lowering and compile seconds, the chunk,
-the scan trip count, and (unless --no-render) masks/s over two batches after compilation.
+the scan trip counts, and (unless --no-render) masks/s over three batches of the compiled
+executable, after one warm-up call.
 """
 
 from __future__ import annotations
