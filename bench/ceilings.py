@@ -50,6 +50,34 @@ def _summary(times_s, work, unit_scale):
     return statistics.median(rates), _pct(rates, 0.1), _pct(rates, 0.9)
 
 
+def _jax_times(f, args, iters: int, inner: int, warmup: int) -> list:
+    """Seconds per call of jitted ``f(*args)``: each sample issues ``inner`` calls back to back
+    and synchronises once; ``iters`` samples after one compile call and ``warmup`` samples."""
+    import jax
+
+    def sample():
+        t = time.perf_counter()
+        outs = [f(*args) for _ in range(inner)]
+        jax.block_until_ready(outs)
+        return (time.perf_counter() - t) / inner
+
+    jax.block_until_ready(f(*args))
+    for _ in range(warmup):
+        sample()
+    return [sample() for _ in range(iters)]
+
+
+def jax_matmul_times(n: int = 8192, iters: int = 20, inner: int = 10, warmup: int = 3) -> list:
+    """Seconds per bf16 (n, n) @ (n, n) product (A, B ~ N(0, 1)), by :func:`_jax_times`."""
+    import jax
+    import jax.numpy as jnp
+
+    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(k1, (n, n), jnp.bfloat16)
+    b = jax.random.normal(k2, (n, n), jnp.bfloat16)
+    return _jax_times(jax.jit(lambda a, b: a @ b), (a, b), iters, inner, warmup)
+
+
 def jax_ceilings(n: int = 8192, copy_mib: int = 1024, iters: int = 20, inner: int = 10,
                  warmup: int = 3) -> dict:
     """bf16 matmul and copy ceilings measured with jax on its default device."""
@@ -58,29 +86,11 @@ def jax_ceilings(n: int = 8192, copy_mib: int = 1024, iters: int = 20, inner: in
     import jax.numpy as jnp
 
     dev = jax.devices()[0]
-    k1, k2 = jax.random.split(jax.random.PRNGKey(0))
-    a = jax.random.normal(k1, (n, n), jnp.bfloat16)
-    b = jax.random.normal(k2, (n, n), jnp.bfloat16)
-    mm = jax.jit(lambda a, b: a @ b)
-
-    def sample(f, *args):
-        t = time.perf_counter()
-        outs = [f(*args) for _ in range(inner)]
-        jax.block_until_ready(outs)
-        return (time.perf_counter() - t) / inner
-
-    jax.block_until_ready(mm(a, b))
-    for _ in range(warmup):
-        sample(mm, a, b)
-    mm_times = [sample(mm, a, b) for _ in range(iters)]
-    del a, b
+    mm_times = jax_matmul_times(n, iters, inner, warmup)
 
     x = jnp.ones((copy_mib * 2 ** 20 // 2,), jnp.bfloat16)
     inc = jax.jit(lambda x: x + jnp.bfloat16(1))
-    jax.block_until_ready(inc(x))
-    for _ in range(warmup):
-        sample(inc, x)
-    cp_times = [sample(inc, x) for _ in range(iters)]
+    cp_times = _jax_times(inc, (x,), iters, inner, warmup)
     nbytes = 2 * x.nbytes
     del x
 

@@ -118,29 +118,16 @@ def _peak_bytes(device) -> int | None:
     return int(stats["peak_bytes_in_use"]) if stats and "peak_bytes_in_use" in stats else None
 
 
-def measure_matmul(n: int, reps: int = 20, inner: int = 10) -> float:
-    """bf16 (n x n) @ (n x n) FLOP/s, bench/ceilings.py's method: one sample = ``inner`` products
-    issued back to back and one synchronisation, median of ``reps`` samples after 3 warm-up ones.
+def measure_matmul(n: int) -> float:
+    """bf16 (n x n) @ (n x n) FLOP/s by bench/ceilings.py's method (``jax_matmul_times``: 10
+    products back to back per sample, median of 20 samples).
 
     One synchronised product per sample (the method before 2026-12-16) counted dispatch and
     the sync in every 1.7 ms product: on one H100 it read 477-626 TFLOP/s across processes
     while bench/ceilings.py read 679-694 in the same lease, so MFUs over it ran high and noisy."""
-    import jax
-    import jax.numpy as jnp
+    from bench.ceilings import jax_matmul_times
 
-    ka, kb = jax.random.split(jax.random.PRNGKey(0))
-    a = jax.random.normal(ka, (n, n), jnp.bfloat16)
-    b = jax.random.normal(kb, (n, n), jnp.bfloat16)
-    f = jax.jit(lambda a, b: a @ b)
-    times = []
-    for i in range(3 + reps):
-        t = time.perf_counter()
-        for _ in range(inner):
-            c = f(a, b)
-        c.block_until_ready()
-        if i >= 3:
-            times.append((time.perf_counter() - t) / inner)
-    return 2.0 * n ** 3 / statistics.median(times)
+    return 2.0 * n ** 3 / statistics.median(jax_matmul_times(n))
 
 
 _T0 = time.perf_counter()
