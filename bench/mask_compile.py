@@ -69,16 +69,12 @@ def main():
     if not args.no_render:
         # the compiled executable itself (a jit call would compile again: .lower().compile()
         # does not fill the jit's cache), on the model's reference pose
-        b, f32, m = args.batch, np.float32, ren.model
-        inputs = [np.repeat(m.qpos0[None], b, 0).astype(f32), np.zeros((b, ren.nmocap, 3), f32),
-                  np.tile(np.array([1, 0, 0, 0], f32), (b, ren.nmocap, 1)),
-                  np.repeat(m.body_pos[None], b, 0).astype(f32), np.repeat(m.body_quat[None], b, 0).astype(f32),
-                  np.zeros((b, ren.nsite, 3), f32)]
-        inputs = [jax.device_put(x) for x in inputs]
-        jax.block_until_ready(compiled(*inputs, False, ren._scene))
+        inputs = jax.device_put(ren.reference_inputs())  # on the device once, as before
+        b = args.batch
+        jax.block_until_ready(compiled(*inputs))
         t = time.perf_counter()
         for _ in range(3):
-            out = compiled(*inputs, False, ren._scene)
+            out = compiled(*inputs)
         jax.block_until_ready(out)
         row["masks_per_s"] = round(3 * b / (time.perf_counter() - t), 1)
         row["arm_pixels_frame0"] = int(np.asarray(out[0]).sum())

@@ -642,13 +642,20 @@ class ArmMaskRenderer:
             raise ValueError(f"expected shape {(n,) + shape} or {shape}, got {x.shape}")
         return x
 
+    def reference_inputs(self) -> tuple:
+        """Positional inputs of the jitted batch render for ``batch_size`` copies of the model's
+        reference pose (``qpos0``, ``mj_resetData``'s mocap, the model's body poses; sites from
+        kinematics): ``(qpos, mocap_pos, mocap_quat, body_pos, body_quat, site_xpos, use_site,
+        scene)``, for :meth:`lower` and for calling its compiled executable directly."""
+        b, f32, m = self.batch_size, np.float32, self.model
+        rep = lambda x: np.repeat(np.asarray(x, f32)[None], b, 0)  # noqa: E731
+        return (rep(m.qpos0), rep(self._default_mocap_pos), rep(self._default_mocap_quat),
+                rep(m.body_pos), rep(m.body_quat), np.zeros((b, self.nsite, 3), f32), False, self._scene)
+
     def lower(self):
         """The jitted batch render lowered for this renderer's batch size (``jax.stages.Lowered``:
         ``.as_text()``, ``.compile()``), e.g. to time its compilation apart from rendering."""
-        b, f32 = self.batch_size, np.float32
-        args = [np.zeros((b, self.nq), f32), np.zeros((b, self.nmocap, 3), f32), np.zeros((b, self.nmocap, 4), f32),
-                np.zeros((b, self.nbody, 3), f32), np.zeros((b, self.nbody, 4), f32), np.zeros((b, self.nsite, 3), f32)]
-        return self._render_batch.lower(*args, False, self._scene)
+        return self._render_batch.lower(*self.reference_inputs())
 
     def render(self, qpos, mocap_pos=None, mocap_quat=None, body_pos=None, body_quat=None,
                site_xpos=None) -> np.ndarray:
