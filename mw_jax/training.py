@@ -11,7 +11,9 @@
 * :func:`train_loop` runs steps with a tqdm bar, writes metrics every ``log_every``
   steps to ``metrics.jsonl`` (and TensorBoard when installed), saves through a
   :class:`mw_jax.checkpoint.Checkpointer`, and stops with :class:`NonFiniteError` at
-  the first non-finite loss or gradient norm, never saving a non-finite state.
+  the first non-finite loss or gradient norm, never saving a non-finite state. A
+  ``should_stop`` callable (train.py: SIGTERM/SIGINT) ends it early after a step, with a
+  checkpoint at that step.
 
 Randomness: the per-step key is ``fold_in(state.rng, state.step)``, so a resumed run
 draws exactly the keys an uninterrupted one would. Data: batch ``i`` of the stream is
@@ -355,6 +357,8 @@ def train_loop(
     num_steps: int | None = None,
     progress: bool = True,
     on_step: Callable[[int, dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    stop_sync_every: int = 10,
 ) -> TrainState:
     """Train from ``state`` until ``cfg.train.steps`` (or ``num_steps`` more steps).
 
@@ -365,6 +369,17 @@ def train_loop(
     loss it is, 0-based) and the terms. Checkpoints are written every ``train.save_every``
     steps and at the end, only after the step's metrics and the parameters are checked finite.
     ``on_step(step, metrics)`` is called with each step's host metrics (tests use it).
+
+    ``should_stop()`` (e.g. a flag a SIGTERM handler sets) is asked after each step but the
+    last; when it is true the loop flushes and checks the metrics and parameters as before a
+    periodic save (writing the steps since the last log step as a record at this step, as at
+    the end step), saves a checkpoint at that step (unless that step was just saved; same
+    data position bookkeeping, so it resumes like any other), waits for it to be written and
+    returns the state early (``state.step`` < the end step tells the caller). On several
+    processes a collective save needs every process to stop at the same step, so there
+    ``should_stop()`` is asked every ``stop_sync_every`` steps only and the loop stops when
+    it is true on any process (an all-gather of the flags); on one process it is a plain
+    call, no device work.
     """
     tc = cfg.train
     start = int(jax.device_get(state.step))
@@ -381,7 +396,7 @@ def train_loop(
 
         bar = tqdm(total=end, initial=start, desc=f"train {cfg.name}", unit="step", dynamic_ncols=True)
 
-    def flush(keep_last: bool):
+    def flush(keep_last: bool, stop: int | None = None):
         nonlocal t_window
         while len(pending) > (1 if keep_last else 0):
             idx, m = pending.pop(0)
@@ -391,7 +406,7 @@ def train_loop(
                 on_step(idx, host)
             window.append(host)
             done = idx + 1
-            if done % tc.log_every == 0 or done == end:
+            if done % tc.log_every == 0 or done == end or done == stop:
                 now = time.perf_counter()
                 mean = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
                 mean["steps_per_sec"] = len(window) / max(now - t_window, 1e-9)
@@ -401,6 +416,21 @@ def train_loop(
                 window.clear()
                 t_window = now
 
+    def save(i: int, state: TrainState):
+        if not bool(_params_finite(state.params)):
+            raise NonFiniteError(i, {"params": float("nan")})
+        checkpointer.save(i + 1, state, data_position=data_start + i + 1 - start, assets=assets)
+
+    multi = _multi_process()
+    if stop_sync_every < 1:
+        raise ValueError(f"stop_sync_every must be >= 1, got {stop_sync_every}")
+
+    def stop_requested(done: int) -> bool:
+        if not multi:
+            return bool(should_stop())
+        return done % stop_sync_every == 0 and _any_process(should_stop())
+
+    stopped_at = None
     try:
         it = data.iterate(data_start)
         for i in range(start, end):
@@ -408,15 +438,19 @@ def train_loop(
             state, metrics = ts.step(state, batch)
             pending.append((i, metrics))
             done = i + 1
-            must_sync = done % tc.log_every == 0 or done == end or (
-                checkpointer is not None and checkpointer.should_save(done, end))
+            periodic = checkpointer is not None and checkpointer.should_save(done, end)
+            must_sync = done % tc.log_every == 0 or done == end or periodic
             flush(keep_last=not must_sync)
             if bar is not None:
                 bar.update(1)
-            if checkpointer is not None and checkpointer.should_save(done, end):
-                if not bool(_params_finite(state.params)):
-                    raise NonFiniteError(i, {"params": float("nan")})
-                checkpointer.save(done, state, data_position=data_start + done - start, assets=assets)
+            if periodic:
+                save(i, state)
+            if should_stop is not None and done < end and stop_requested(done):
+                flush(keep_last=False, stop=done)  # checks metrics finite; logs the partial window
+                if checkpointer is not None and not periodic:
+                    save(i, state)
+                stopped_at = done
+                break
         flush(keep_last=False)
     finally:
         if bar is not None:
@@ -424,4 +458,19 @@ def train_loop(
         writer.close()
         if checkpointer is not None:
             checkpointer.wait()
+    if stopped_at is not None:
+        log.info("stopped at step %d on request (of %d)%s", stopped_at, end,
+                 f"; saved checkpoint {stopped_at} in {checkpointer.directory}"
+                 if checkpointer is not None else "; no checkpointer, nothing saved")
     return state
+
+
+def _multi_process() -> bool:
+    return jax.process_count() > 1
+
+
+def _any_process(flag: bool) -> bool:
+    """True on every process when ``flag`` is true on any (a collective: all must call it)."""
+    from jax.experimental import multihost_utils
+
+    return bool(np.any(multihost_utils.process_allgather(np.asarray(bool(flag)))))

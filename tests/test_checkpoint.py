@@ -1,6 +1,7 @@
 """Checkpoints and the training loop on one compiled tiny step (mesh 2x4): save/restore
-continues exactly, written-on-8 restores on 1, keep-last-N, metrics/saves of the loop, and
-a non-finite loss stops the loop without saving the bad state."""
+continues exactly, written-on-8 restores on 1, keep-last-N, metrics/saves of the loop, a
+non-finite loss stops the loop without saving the bad state, and a stop request saves the
+step it stops at, which resumes exactly."""
 
 import pathlib
 
@@ -151,3 +152,84 @@ def test_nonfinite_loss_stops_naming_step_and_term(run, tmp_path):
     params = ck.load_params(tmp_path)
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(params))
     ckpt.close()
+
+
+# ----------------------------------------------------------------------------- stop on request
+
+
+def _stop_after(n):
+    """should_stop: true from its ``n``-th call on (a SIGTERM handler's flag, set then)."""
+    calls = []
+
+    def should_stop():
+        calls.append(1)
+        return len(calls) >= n
+
+    should_stop.calls = calls
+    return should_stop
+
+
+def test_stop_on_request_saves_that_step_and_resumes_exactly(run, tmp_path, caplog):
+    ts, policy = run["ts"], run["policy"]
+    cfg = apply_overrides(run["cfg"], {"train.steps": 4, "train.log_every": 2})
+    data = training.FakeData(policy, cfg.train.batch_size, seed=0)  # run["states"]' batches
+    ckpt = ck.Checkpointer(tmp_path, save_every=2, keep=2)
+    should_stop = _stop_after(3)
+    with caplog.at_level("INFO", logger="mw_jax.training"):
+        state = training.train_loop(ts, jax.device_put(run["states"][0], ts.state_shardings), data, cfg,
+                                    workdir=tmp_path, checkpointer=ckpt, progress=False,
+                                    should_stop=should_stop)
+    assert int(state.step) == 3 and len(should_stop.calls) == 3
+    assert ckpt.all_steps() == [2, 3]  # the periodic save and the stop step (not a multiple of 2)
+    assert "stopped at step 3 on request (of 4); saved checkpoint 3" in caplog.text
+    assert [r["step"] for r in training.read_metrics(tmp_path)] == [2, 3]  # step 3's partial window
+    ckpt.close()
+    del state
+
+    # resumed like a periodic checkpoint: a fresh Checkpointer finds it and its data position
+    ckpt = ck.Checkpointer(tmp_path, save_every=2, keep=2)
+    assert ckpt.latest_step() == 3
+    restored, pos = ckpt.restore(ts.abstract_state())
+    assert pos == 3 and int(restored.step) == 3
+    training.truncate_metrics(tmp_path, 3)
+    resumed = training.train_loop(ts, restored, data, cfg, workdir=tmp_path, checkpointer=ckpt,
+                                  data_position=pos, progress=False, should_stop=lambda: False)
+    _leaves_equal(jax.device_get(resumed), run["states"][4])  # == 4 uninterrupted steps, bitwise
+    assert ckpt.all_steps() == [3, 4]  # keep=2 counts the stop step like any other
+    assert [r["step"] for r in training.read_metrics(tmp_path)] == [2, 3, 4]
+    ckpt.close()
+
+
+class _RecordingCheckpointer:
+    """What train_loop uses of a Checkpointer, recording saves instead of writing them."""
+
+    should_save = ck.Checkpointer.should_save
+
+    def __init__(self, directory, save_every):
+        self.directory, self.save_every, self.saved = directory, save_every, []
+
+    def save(self, step, state, *, data_position, assets=None):
+        self.saved.append((step, data_position, int(state.step)))
+
+    def wait(self):
+        pass
+
+
+def test_stop_on_several_processes_is_agreed_every_few_steps(run, tmp_path, monkeypatch):
+    """Several processes: should_stop is asked every stop_sync_every steps and all-gathered (the
+    real process_allgather, over this one process); a stop at a save step saves once."""
+    ts, policy = run["ts"], run["policy"]
+    cfg = apply_overrides(run["cfg"], {"train.steps": 8, "train.log_every": 100})
+    gathered = []
+    real_any = training._any_process
+    monkeypatch.setattr(training, "_multi_process", lambda: True)
+    monkeypatch.setattr(training, "_any_process", lambda flag: gathered.append(flag) or real_any(flag))
+    ckpt = _RecordingCheckpointer(tmp_path, save_every=2)
+    should_stop = _stop_after(2)
+    state = training.train_loop(ts, jax.device_put(run["states"][0], ts.state_shardings),
+                                training.FakeData(policy, cfg.train.batch_size, seed=0), cfg,
+                                checkpointer=ckpt, progress=False, should_stop=should_stop,
+                                stop_sync_every=2, data_position=10)
+    assert int(state.step) == 4
+    assert gathered == [False, True]  # asked after steps 2 and 4 only
+    assert ckpt.saved == [(2, 12, 2), (4, 14, 4)]  # step 4 is a periodic save: not saved twice
