@@ -11,6 +11,10 @@ refused unless ``--resume`` (continue from its latest complete checkpoint, with 
 data order) or ``--overwrite`` (delete it and start over) is given. When the dataset at
 ``data.path`` is absent it is generated first (``python -m mw_jax.datagen``), unless
 ``--no-datagen``. ``--fake-data`` trains on ``policy.fake_batch`` (tests, benchmarks).
+
+SIGTERM or SIGINT (``timeout``, a preemption, Ctrl-C) during training stops the run after
+the current step with a checkpoint at that step, and train.py exits 128 + the signal number
+(143, 130); a second signal kills it at once. ``--resume`` continues from that step.
 See docs/TRAINING.md.
 """
 
@@ -20,10 +24,13 @@ import argparse
 import inspect
 import json
 import logging
+import os
 import pathlib
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent
@@ -158,6 +165,53 @@ def make_data_source(cfg, data_path: pathlib.Path, shard_index: int, shard_count
     return training.LoaderData(make_iterator, supports_start=start_kw is not None), assets
 
 
+# ----------------------------------------------------------------------------- graceful stop
+
+
+class GracefulStop:
+    """SIGTERM/SIGINT -> a request to stop after the current step (``train_loop(should_stop=...)``).
+
+    The first signal sets :attr:`signum`, writes one line to stderr and puts both signals'
+    default action (terminate) back, so a second one kills the process at once. Use as a
+    context manager around training: it installs the handlers on entry (main thread only) and
+    restores the previous ones on exit. A signal the process inherited as ignored stays
+    ignored (as Python does for SIGINT).
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum, frame) -> None:
+        self.signum = signum
+        for s in self._previous:
+            signal.signal(s, signal.SIG_DFL)
+        # os.write, not print: the handler may run while the main thread is inside a write to sys.stderr
+        os.write(2, (f"train.py: {signal.Signals(signum).name}: saving a checkpoint after the "
+                     "current step, then stopping (send it again to exit at once, unsaved)\n").encode())
+
+    def __enter__(self) -> GracefulStop:
+        if threading.current_thread() is not threading.main_thread():
+            return self  # signal.signal works in the main thread only; nothing installed
+        for s in self.SIGNALS:
+            previous = signal.getsignal(s)
+            if previous is signal.SIG_IGN:
+                continue
+            self._previous[s] = previous
+            signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, previous in self._previous.items():
+            signal.signal(s, previous)
+        self._previous.clear()
+
+
 # ----------------------------------------------------------------------------- main
 
 
@@ -250,15 +304,24 @@ def main(argv=None) -> int:
         (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
 
     try:
-        state = training.train_loop(ts, state, data, cfg, workdir=workdir, checkpointer=ckpt,
-                                    assets=assets, data_position=data_position,
-                                    progress=not args.no_progress)
+        with GracefulStop() as stop:  # every host handles its own signal; train_loop agrees on the step
+            state = training.train_loop(ts, state, data, cfg, workdir=workdir, checkpointer=ckpt,
+                                        assets=assets, data_position=data_position,
+                                        progress=not args.no_progress, should_stop=stop)
     except training.NonFiniteError as e:
         ckpt.close()
         print(f"train.py: error: {e}", file=sys.stderr)
         return 1
     steps = ckpt.all_steps()
     ckpt.close()
+    final = int(jax.device_get(state.step))
+    if final < cfg.train.steps:  # only a stop request ends train_loop early
+        # on several hosts, one that got no signal stops with the others (and exits as for SIGTERM)
+        signum = stop.signum or signal.SIGTERM
+        why = signal.Signals(signum).name if stop() else "another process's stop request"
+        print(f"stopped: {why} at step {final} of {cfg.train.steps}, not finished; saved checkpoint "
+              f"{final} in {ckpt.directory} (steps {steps}); continue with --resume", file=sys.stderr)
+        return 128 + signum
     records = training.read_metrics(workdir)
     if records:
         first, last = records[0], records[-1]

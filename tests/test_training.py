@@ -1,6 +1,8 @@
-"""Schedule and optimizer, train.py's refusals, and a SIGKILLed train.py run that resumes
-from its last complete checkpoint to exactly the state of an uninterrupted run."""
+"""Schedule and optimizer, train.py's refusals, its SIGTERM/SIGINT handling, and a SIGKILLed
+train.py run that resumes from its last complete checkpoint to exactly the state of an
+uninterrupted run."""
 
+import functools
 import importlib.util
 import json
 import os
@@ -99,6 +101,74 @@ def test_refuses_missing_dataset(tmp_path, capsys):
                                "--workdir", str(tmp_path / "r"), "--no-datagen"])
     assert "dataset not found at" in err and "mw_jax.datagen" in err
     assert not (tmp_path / "r").exists()
+
+
+# ----------------------------------------------------------------------------- SIGTERM / SIGINT
+
+
+def test_graceful_stop_first_signal_requests_a_stop_and_restores_on_exit(capfd):
+    mod = _train_module()
+    before = {s: signal.getsignal(s) for s in mod.GracefulStop.SIGNALS}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with mod.GracefulStop() as stop:
+            assert signal.getsignal(sig) == stop._handle  # else raising it would end pytest
+            assert not stop()
+            signal.raise_signal(sig)
+            assert stop() and stop.signum == sig
+            # a second signal takes the default action (terminate): see the next test
+            assert all(signal.getsignal(s) is signal.SIG_DFL for s in before)
+        assert {s: signal.getsignal(s) for s in before} == before
+        err = capfd.readouterr().err
+        assert err.startswith(f"train.py: {sig.name}: saving a checkpoint after the current step") \
+            and err.count("\n") == 1, err
+    # a signal inherited as ignored (e.g. SIGINT of a background job) stays ignored
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with mod.GracefulStop() as stop:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            signal.raise_signal(signal.SIGINT)
+            assert not stop()
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before[signal.SIGINT])
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_graceful_stop_second_signal_kills_at_once(sig):
+    code = (f"import signal, sys; sys.path.insert(0, {str(REPO_ROOT)!r}); import train\n"
+            "stop = train.GracefulStop().__enter__()\n"
+            f"signal.raise_signal({int(sig)}); assert stop(); print('stop requested', flush=True)\n"
+            f"signal.raise_signal({int(sig)}); print('still alive')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == -sig and r.stdout == "stop requested\n", (r.returncode, r.stdout, r.stderr)
+
+
+def test_train_py_stopped_by_sigterm_exits_143_not_done(tmp_path, capfd, monkeypatch):
+    """main's wiring: train_loop gets the handler's flag as should_stop; a loop that returns
+    early (as train_loop does on a stop) makes train.py report the stop and exit 128 + 15."""
+    mod = _train_module()
+    before = signal.getsignal(signal.SIGTERM)
+    seen = {}
+
+    def stopping_loop(ts, state, data, cfg, *, should_stop, **kwargs):
+        seen["before"] = should_stop()
+        if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, before):
+            pytest.fail("no SIGTERM handler installed during training")
+        signal.raise_signal(signal.SIGTERM)  # as `timeout` or a preemption would, mid-run
+        seen["after"] = should_stop()
+        return state.replace(step=jnp.asarray(3, jnp.int32))  # what train_loop returns when stopped at 3
+
+    monkeypatch.setattr(training, "train_loop", stopping_loop)
+    monkeypatch.setattr(training, "make_train_step", functools.partial(  # compiles init only: make it quick
+        training.make_train_step, compiler_options={"xla_backend_optimization_level": 0}))
+    code = mod.main(["--config", "configs/tiny.py", "train.steps=8", "--workdir", str(tmp_path / "r"),
+                     "--fake-data", "--no-progress"])
+    out, err = capfd.readouterr()
+    assert code == 143 and seen == {"before": False, "after": True}
+    assert "train.py: SIGTERM: saving a checkpoint after the current step" in err
+    assert "stopped: SIGTERM at step 3 of 8, not finished; saved checkpoint 3" in err and "--resume" in err
+    assert "done:" not in out
+    assert signal.getsignal(signal.SIGTERM) == before  # handlers restored after training
 
 
 # ----------------------------------------------------------------------------- SIGKILL + resume
