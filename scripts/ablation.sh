@@ -10,8 +10,12 @@
 #    175-step limit, replan every 2 steps) and prints the tables.
 # Outputs: runs/ablation/<variant>/ (checkpoints, metrics.jsonl, eval/results.json, eval/table.md).
 # VARIANTS="aimg aimg_hrc" limits the variants; EVAL_EPISODES overrides the 25 episodes;
-# TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds) bound each phase to fit a fixed lease: a run
-# stopped by TRAIN_TIMEOUT is evaluated at its last saved checkpoint (the tables name the step);
+# TRAIN_TIMEOUT / EVAL_TIMEOUT (seconds) bound each phase to fit a fixed lease: timeout's
+# SIGTERM makes train.py finish its current step, save it and exit (timeout still returns 124,
+# which is not a failure here), so RESUME=1 continues from exactly there; evaluation uses the
+# newest step that every variant saved (they stop at different steps, so usually their last
+# periodic train.save_every checkpoint, kept when train.keep_checkpoints >= 2; the tables
+# name the step);
 # one stopped by EVAL_TIMEOUT keeps the tasks it finished in eval/results.partial.json.
 # DEADLINE=S sizes both phases to end S seconds after the start (after datagen, training gets
 # what is left minus EVAL_RESERVE, default 150 s; evaluation the rest), for one fixed lease.
