@@ -4,6 +4,10 @@
     -> (B, Lq, width)
 q/k/v/out are Linear layers with bias; scores are computed in float32. ``mask`` is a
 bool (B, Lq, Lk) (True = attend) or None.
+
+Also :data:`ATTENTION_OUT`, the ``checkpoint_name`` of the output of every unfused attention
+in the model (``attend`` here, i.e. the DiT's and HRC's; the decoder's; the ViT's XLA path),
+which remat policy "dots_attn" saves (mw_jax.vision.remat_block).
 """
 
 from __future__ import annotations
@@ -14,6 +18,22 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
+
+# checkpoint_name of an attention output (B, Lq, H, Dh): saved by remat policy "dots_attn"
+ATTENTION_OUT = "attention_out"
+
+
+def name_attention_out(o):
+    """``checkpoint_name(o, ATTENTION_OUT)``: an identity that remat policy "dots_attn" saves.
+
+    For an unfused (XLA) attention this keeps the backward from recomputing the P @ V product
+    (the output is what the output projection's weight gradient reads); the scores and the
+    softmax are still recomputed, since their VJP needs the probabilities (B * H * Lq * Lk per
+    layer), which no policy here saves. Not for the fused kernels' outputs: their residuals
+    are saved by primitive (mw_jax.vision.fused_attention_saveable), and a name would keep a
+    second copy."""
+    return checkpoint_name(o, ATTENTION_OUT)
 
 
 def attend(q, k, v, mask=None):
@@ -23,7 +43,7 @@ def attend(q, k, v, mask=None):
     if mask is not None:
         scores = jnp.where(mask[:, None], scores, jnp.finfo(jnp.float32).min)
     probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-    return jnp.einsum("bhqk,bkhd->bqhd", probs, v)
+    return name_attention_out(jnp.einsum("bhqk,bkhd->bqhd", probs, v))
 
 
 class MultiHeadAttention(nn.Module):

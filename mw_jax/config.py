@@ -28,6 +28,15 @@ class ConfigError(ValueError):
     """A configuration key or value is invalid; the message names it."""
 
 
+# model.remat: the rematerialisation policies of the vision, decoder and DiT blocks
+# (mw_jax.vision.remat_block): "none" saves every activation; "full" recomputes the whole
+# block in the backward; "dots" saves the outputs of matmuls without batch dimensions
+# (jax.checkpoint_policies.dots_with_no_batch_dims_saveable); "dots_attn" also saves the
+# attention outputs (and a fused kernel's softmax statistics), so the backward does not
+# re-run the attention forward.
+REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
+
+
 # ----------------------------------------------------------------------------- model
 
 
@@ -141,7 +150,7 @@ class ModelConfig:
     image_token_id: int = 151667
 
     dtype: str = "bfloat16"  # compute dtype; parameters stay float32
-    remat: str = "none"  # "none" | "full" | "dots" (rematerialisation policy of blocks)
+    remat: str = "none"  # "none" | "full" | "dots" | "dots_attn": the blocks' remat policy (REMAT_POLICIES)
     # run each tower's blocks under nn.scan (one compiled block per tower; stacked params,
     # mw_jax.scan) instead of an unrolled loop
     scan_layers: bool = False
@@ -251,8 +260,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError("model.use_hrc=True needs model.use_aimg=True (HRC composes AIMG's M)")
     if m.visual_source not in ("decoder", "projector"):
         raise ConfigError(f"model.visual_source must be 'decoder' or 'projector', got {m.visual_source!r}")
-    if m.remat not in ("none", "full", "dots"):
-        raise ConfigError(f"model.remat must be 'none', 'full' or 'dots', got {m.remat!r}")
+    if m.remat not in REMAT_POLICIES:
+        raise ConfigError(f"model.remat must be one of {', '.join(map(repr, REMAT_POLICIES))}, got {m.remat!r}")
     if m.dtype not in ("float32", "bfloat16", "float16"):
         raise ConfigError(f"model.dtype must be float32, bfloat16 or float16, got {m.dtype!r}")
     if m.dit.condition not in ("prefix", "add", "cross"):

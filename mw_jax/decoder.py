@@ -27,6 +27,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mw_jax.attention import name_attention_out
 from mw_jax.config import DecoderConfig
 from mw_jax.vision import INIT_STD, RMSNorm, dense, remat_block
 from mw_jax.sharding import constrain
@@ -66,7 +67,7 @@ class Qwen2Attention(nn.Module):
         k = dense(c.num_kv_heads * hd, self.dtype, "k_proj")(x).reshape(b, l, c.num_kv_heads, hd)
         v = dense(c.num_kv_heads * hd, self.dtype, "v_proj")(x).reshape(b, l, c.num_kv_heads, hd)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
-        o = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd ** -0.5)
+        o = name_attention_out(jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd ** -0.5))
         return dense(c.hidden_size, self.dtype, "o_proj", use_bias=False)(o.reshape(b, l, -1))
 
 
@@ -102,7 +103,7 @@ class Qwen2Decoder(nn.Module):
     Attributes:
       cfg: DecoderConfig.
       dtype: compute dtype (params stay float32; logits are returned in float32).
-      remat: "none" | "full" | "dots", applied to every block.
+      remat: "none" | "full" | "dots" | "dots_attn" (mw_jax.vision.remat_block), applied to every block.
     """
 
     cfg: DecoderConfig

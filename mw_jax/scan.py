@@ -35,7 +35,8 @@ def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
     (B, L, D) is the carry (constrained to ``("batch", "seq", "embed")`` after each block,
     as the unrolled loops do), the ``num_broadcast`` other arguments are the same for every
     layer. Parameters get a leading axis of size ``length``; each layer draws its own init
-    RNG. ``remat`` wraps the block body ("none" | "full" | "dots").
+    RNG. ``remat`` wraps the block body ("none" | "full" | "dots" | "dots_attn";
+    mw_jax.vision.remat_block).
     """
 
     class Step(block_cls):

@@ -32,9 +32,11 @@ from typing import Any
 
 import flax.linen as nn
 import jax
+import jax.extend
 import jax.numpy as jnp
 
-from mw_jax.config import VisionConfig
+from mw_jax.attention import ATTENTION_OUT, name_attention_out
+from mw_jax.config import REMAT_POLICIES, VisionConfig
 from mw_jax.sharding import constrain
 
 INIT_STD = 0.02
@@ -45,20 +47,88 @@ def as_dtype(dtype: Any):
     return jnp.dtype(dtype)
 
 
+# jax's cuDNN flash attention: the forward primitive whose outputs (the attention output and
+# the softmax statistics) are the residuals of its custom VJP (jax._src.cudnn.fused_attention_stablehlo)
+CUDNN_ATTENTION_FWD = "dot_product_attention_fwd_wrapper"
+# the Pallas flash attention's forward kernel (jax.experimental.pallas.ops.gpu.attention.mha)
+PALLAS_ATTENTION_FWD = "mha_forward"
+
+
+def _sub_jaxprs(params):
+    for v in params.values():
+        for x in v if isinstance(v, (list, tuple)) else (v,):
+            if isinstance(x, jax.extend.core.ClosedJaxpr):
+                yield x.jaxpr
+            elif isinstance(x, jax.extend.core.Jaxpr):
+                yield x
+
+
+def _calls_pallas_kernel(jaxpr, kernel: str) -> bool:
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "pallas_call":
+            name = eqn.params.get("name", eqn.params.get("name_and_src_info"))
+            if str(getattr(name, "name", name)) == kernel:
+                return True
+        if any(_calls_pallas_kernel(j, kernel) for j in _sub_jaxprs(eqn.params)):
+            return True
+    return False
+
+
+def fused_attention_saveable(prim, *_, **params) -> bool:
+    """Remat policy: save the outputs of the fused attention kernels' forward.
+
+    A fused kernel's backward reads residuals made inside its custom VJP's forward rule (the
+    output and the softmax statistics), so a ``checkpoint_name`` on the value it returns
+    labels a copy that the backward never reads, and the kernel's forward would still run
+    again under remat. Saved here by equation instead: cuDNN's forward primitive
+    (:data:`CUDNN_ATTENTION_FWD`), and for Pallas the ``custom_vjp_call`` through which
+    ``mha``'s forward rule calls its own forward kernel (:data:`PALLAS_ATTENTION_FWD`) with
+    ``return_residuals=True``. Both names are jax internals (jax 0.10.2); the CPU tests
+    (tests/test_remat_attention.py) fail if they stop matching.
+    """
+    if prim.name == CUDNN_ATTENTION_FWD:
+        return True
+    if prim.name == "custom_vjp_call" and "call_jaxpr" in params:
+        return _calls_pallas_kernel(params["call_jaxpr"].jaxpr, PALLAS_ATTENTION_FWD)
+    return False
+
+
+def checkpoint_policy(remat: str):
+    """The ``jax.checkpoint`` policy of remat "dots" or "dots_attn" (None for "none" / "full").
+
+    "dots": save matmul outputs without batch dimensions
+    (``jax.checkpoint_policies.dots_with_no_batch_dims_saveable``), recompute the rest.
+    "dots_attn": "dots", plus every attention output named :data:`mw_jax.attention.ATTENTION_OUT`
+    (the unfused attentions) and the fused kernels' forward outputs
+    (:func:`fused_attention_saveable`), so the backward does not run the attention forward again
+    (for the unfused ones: not P @ V again; the scores and softmax still are, see
+    :func:`mw_jax.attention.name_attention_out`).
+    """
+    cp = jax.checkpoint_policies
+    if remat == "dots":
+        return cp.dots_with_no_batch_dims_saveable
+    if remat == "dots_attn":
+        return cp.save_from_both_policies(
+            cp.dots_with_no_batch_dims_saveable,
+            cp.save_from_both_policies(cp.save_only_these_names(ATTENTION_OUT), fused_attention_saveable))
+    if remat in ("none", "full"):
+        return None
+    raise ValueError(f"remat must be one of {', '.join(map(repr, REMAT_POLICIES))}, got {remat!r}")
+
+
 def remat_block(cls, remat: str, prevent_cse: bool = True):
-    """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots").
+    """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots" |
+    "dots_attn"; :data:`mw_jax.config.REMAT_POLICIES`, :func:`checkpoint_policy`).
 
     ``prevent_cse=False`` is for a block body under ``nn.scan`` (mw_jax/scan.py), where the
     scan already keeps XLA from merging the recomputation away.
     """
+    policy = checkpoint_policy(remat)  # raises on an unknown name
     if remat == "none":
         return cls
     if remat == "full":
         return nn.remat(cls, prevent_cse=prevent_cse)
-    if remat == "dots":
-        return nn.remat(cls, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
-                        prevent_cse=prevent_cse)
-    raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
+    return nn.remat(cls, policy=policy, prevent_cse=prevent_cse)
 
 
 def dense(features: int, dtype, name: str, use_bias: bool = True) -> nn.Dense:
@@ -112,20 +182,24 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
     on for cuDNN) an odd T is padded by one query/key/value row, the padded key is masked out
     through ``key_value_seq_lengths`` and the padded query row dropped: the result equals the
     unpadded attention (tests/test_attention_impl.py checks values and gradients).
+
+    The XLA path's output is named for remat "dots_attn" (:func:`mw_jax.attention.name_attention_out`);
+    the fused kernels' residuals are saved by :func:`fused_attention_saveable` instead.
     """
     if implementation == "pallas":
         return pallas_self_attention(q, k, v, scale)
     if pad_odd is None:
         pad_odd = implementation == "cudnn"
+    name = (lambda o: o) if implementation == "cudnn" else name_attention_out  # noqa: E731
     b, t = q.shape[:2]
     if not (pad_odd and t % 2):
-        return jax.nn.dot_product_attention(q, k, v, scale=scale, implementation=implementation)
+        return name(jax.nn.dot_product_attention(q, k, v, scale=scale, implementation=implementation))
     pad = ((0, 0), (0, 1), (0, 0), (0, 0))
     qp, kp, vp = (jnp.pad(a, pad) for a in (q, k, v))
     lengths = jnp.full((b,), t, jnp.int32)
     o = jax.nn.dot_product_attention(qp, kp, vp, scale=scale, key_value_seq_lengths=lengths,
                                      implementation=implementation)
-    return o[:, :t]
+    return name(o[:, :t])
 
 
 # Block sizes of the Pallas (Triton) flash attention: forward 64 x 64, backward 32 x 32 tiles;
@@ -225,7 +299,7 @@ class InternViT(nn.Module):
     Attributes:
       cfg: VisionConfig.
       dtype: compute dtype (params stay float32).
-      remat: "none" | "full" | "dots", applied to every block.
+      remat: "none" | "full" | "dots" | "dots_attn" (:func:`remat_block`), applied to every block.
     """
 
     cfg: VisionConfig
