@@ -35,6 +35,7 @@ class ConfigError(ValueError):
 # attention outputs (and a fused kernel's softmax statistics), so the backward does not
 # re-run the attention forward.
 REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
+MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
 
 
 # ----------------------------------------------------------------------------- model
@@ -220,6 +221,9 @@ class TrainConfig:
     # mesh: product must equal the device count; -1 = "all remaining devices"
     mesh_data: int = 1
     mesh_fsdp: int = -1
+    # dtype of AdamW's first moment (optax.adamw(mu_dtype=...)): "float32" (default: the
+    # parameters' dtype) or "bfloat16" (half the bytes; the second moment stays float32)
+    mu_dtype: str = "float32"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,6 +295,8 @@ def validate(cfg: Config) -> None:
             f"data.mask_resolution={cfg.data.mask_resolution} must be a multiple of the visual "
             f"token grid {m.visual_grid}"
         )
+    if cfg.train.mu_dtype not in MU_DTYPES:
+        raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {cfg.train.mu_dtype!r}")
     if cfg.eval.execute_steps > m.action_horizon:
         raise ConfigError("eval.execute_steps must be <= model.action_horizon")
 

@@ -3,8 +3,9 @@
 * :class:`TrainState` ``(step, params, opt_state, rng)`` is a pytree. Parameters are float32
   masters; the policy casts to ``cfg.model.dtype`` internally for compute.
 * :func:`make_optimizer`: global-norm clipping then AdamW (optax defaults b1 0.9, b2 0.999,
-  eps 1e-8; weight decay on arrays of rank >= 2 only), learning rate linear warm-up over
-  ``train.warmup_steps`` then constant or cosine decay to 0 at ``train.steps``.
+  eps 1e-8; weight decay on arrays of rank >= 2 only; first moment in ``train.mu_dtype``),
+  learning rate linear warm-up over ``train.warmup_steps`` then constant or cosine decay to 0
+  at ``train.steps``.
 * :func:`make_train_step` builds ``jax.eval_shape(init)`` -> shardings (by
   :mod:`mw_jax.sharding` rules) -> ``jax.jit(init, out_shardings=...)`` and one
   ``jax.jit`` step with explicit in/out shardings that donates the state.
@@ -40,7 +41,7 @@ import optax
 from jax.sharding import Mesh
 
 from mw_jax import sharding as shd
-from mw_jax.config import Config, ConfigError
+from mw_jax.config import MU_DTYPES, Config, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -98,13 +99,21 @@ def make_schedule(train_cfg) -> optax.Schedule:
 
 
 def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay), schedule)."""
+    """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay, mu_dtype), schedule).
+
+    ``train.mu_dtype`` "float32" leaves optax's default (the first moment in the parameters'
+    float32); "bfloat16" stores the first moment in bfloat16 (optax computes each update from
+    the float32 moment, then casts it for storage). The second moment stays float32.
+    """
     schedule = make_schedule(train_cfg)
+    if train_cfg.mu_dtype not in MU_DTYPES:
+        raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train_cfg.mu_dtype!r}")
+    mu_dtype = None if train_cfg.mu_dtype == "float32" else jnp.dtype(train_cfg.mu_dtype)
     decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)  # noqa: E731
     parts = []
     if train_cfg.grad_clip and train_cfg.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
-    parts.append(optax.adamw(schedule, weight_decay=train_cfg.weight_decay, mask=decay_mask))
+    parts.append(optax.adamw(schedule, weight_decay=train_cfg.weight_decay, mask=decay_mask, mu_dtype=mu_dtype))
     return optax.chain(*parts), schedule
 
 
