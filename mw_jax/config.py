@@ -36,6 +36,7 @@ class ConfigError(ValueError):
 # re-run the attention forward.
 REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
 MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
+CAST_PARAMS = ("none", "bf16_kernels")  # train.cast_params
 
 
 # ----------------------------------------------------------------------------- model
@@ -224,6 +225,11 @@ class TrainConfig:
     # dtype of AdamW's first moment (optax.adamw(mu_dtype=...)): "float32" (default: the
     # parameters' dtype) or "bfloat16" (half the bytes; the second moment stays float32)
     mu_dtype: str = "float32"
+    # "none" (default) or "bf16_kernels": the train step casts, once per step before the
+    # forward, the float32 parameter leaves that the model itself casts to bfloat16 at their
+    # single use (mw_jax.param_cast), instead of a cast per scan iteration and another in
+    # the remat recompute. Same values; casts nothing unless model.dtype is bfloat16.
+    cast_params: str = "none"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -297,6 +303,8 @@ def validate(cfg: Config) -> None:
         )
     if cfg.train.mu_dtype not in MU_DTYPES:
         raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {cfg.train.mu_dtype!r}")
+    if cfg.train.cast_params not in CAST_PARAMS:
+        raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {cfg.train.cast_params!r}")
     if cfg.eval.execute_steps > m.action_horizon:
         raise ConfigError("eval.execute_steps must be <= model.action_horizon")
 

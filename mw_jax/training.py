@@ -6,6 +6,7 @@
   eps 1e-8; weight decay on arrays of rank >= 2 only; first moment in ``train.mu_dtype``),
   learning rate linear warm-up over ``train.warmup_steps`` then constant or cosine decay to 0
   at ``train.steps``.
+* :func:`make_grad_fn`: the loss and its float32 gradients, with ``train.cast_params``.
 * :func:`make_train_step` builds ``jax.eval_shape(init)`` -> shardings (by
   :mod:`mw_jax.sharding` rules) -> ``jax.jit(init, out_shardings=...)`` and one
   ``jax.jit`` step with explicit in/out shardings that donates the state.
@@ -40,8 +41,9 @@ import numpy as np
 import optax
 from jax.sharding import Mesh
 
+from mw_jax import param_cast
 from mw_jax import sharding as shd
-from mw_jax.config import MU_DTYPES, Config, ConfigError
+from mw_jax.config import CAST_PARAMS, MU_DTYPES, Config, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +119,39 @@ def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Sched
     return optax.chain(*parts), schedule
 
 
+def make_grad_fn(policy, cfg: Config) -> Callable:
+    """``grad_fn(params, batch, rng) -> ((loss, metrics), grads)``: ``policy.compute_loss`` and
+    its gradients with respect to the float32 ``params`` (float32, shaped like them).
+
+    ``train.cast_params="bf16_kernels"`` casts to bfloat16, before the forward, the leaves
+    that the model would cast to bfloat16 at their one use anyway
+    (:func:`mw_jax.param_cast.cast_on_use_mask`, found from the loss's jaxpr when the step is
+    traced): one cast of each stacked array per step instead of one per scan iteration and
+    one more in the remat recompute. Loss and gradients are the same values
+    (tests/test_step_options.py); the bfloat16 copies live through the whole forward and backward.
+    """
+    mode = cfg.train.cast_params
+    if mode not in CAST_PARAMS:
+        raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {mode!r}")
+
+    def grad_fn(params, batch, rng):
+        if mode == "none":
+            return jax.value_and_grad(lambda p: policy.compute_loss(p, batch, rng), has_aux=True)(params)
+        mask = param_cast.cast_on_use_mask(policy.compute_loss, params, batch, rng, dtype=jnp.bfloat16)
+        log.info("train.cast_params=%s: casting %s to bfloat16 once per step", mode,
+                 param_cast.describe(params, mask))
+        if not any(jax.tree_util.tree_leaves(mask)):
+            log.warning("train.cast_params=%s casts nothing (model.dtype=%s: no parameter is cast to "
+                        "bfloat16 by the model)", mode, cfg.model.dtype)
+
+        def loss_fn(p):
+            return policy.compute_loss(param_cast.cast_leaves(p, mask, jnp.bfloat16), batch, rng)
+
+        return jax.value_and_grad(loss_fn, has_aux=True)(params)
+
+    return grad_fn
+
+
 def _as_float32(tree):
     return jax.tree_util.tree_map(
         lambda x: x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree
@@ -185,6 +220,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     rules = shd.DEFAULT_RULES if rules is None else rules
     shd.check_batch_size(cfg.train.batch_size, mesh)
     tx, schedule = make_optimizer(cfg.train)
+    grad_fn = make_grad_fn(policy, cfg)
 
     def state_from_params(params, rng):
         params = _as_float32(params)
@@ -205,11 +241,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     def step_fn(state: TrainState, batch):
         with shd.activation_mesh(mesh):
             step_rng = jax.random.fold_in(state.rng, state.step)
-
-            def loss_fn(params):
-                return policy.compute_loss(params, batch, step_rng)
-
-            (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+            (loss, metrics), grads = grad_fn(state.params, batch, step_rng)
             grads = jax.lax.with_sharding_constraint(grads, param_shardings)
             updates, opt_state = tx.update(grads, state.opt_state, state.params)
             params = optax.apply_updates(state.params, updates)
