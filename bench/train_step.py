@@ -3,6 +3,7 @@
     python bench/train_step.py                                   # full config, batch 16, remat none,dots,full
     python bench/train_step.py --config configs/tiny.py --remat none,full --steps 5
     python bench/train_step.py --remat dots train.mesh_fsdp=1 model.dtype=bfloat16
+    python bench/train_step.py --remat dots,dots_attn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels
 
 Each remat policy runs in its own child process (so ``peak_bytes_in_use`` is that
 policy's peak and one OOM does not end the sweep). A child: builds the config with
@@ -53,7 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--config", default="configs/full.py")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     p.add_argument("--batch", type=int, default=16, help="global batch size")
-    p.add_argument("--remat", default="none,dots,full", help="comma-separated remat policies")
+    p.add_argument("--remat", default="none,dots,full",
+                   help="comma-separated remat policies (mw_jax.config.REMAT_POLICIES: none, full, dots, dots_attn)")
     p.add_argument("--steps", type=int, default=10, help="timed steps")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps after compilation")
     p.add_argument("--matmul", type=int, default=None, help="matmul size (default 8192 on GPU, 1024 on CPU)")
@@ -63,7 +65,17 @@ def parse_args(argv=None):
                         "the device time goes (bench/xprof_summary.py); 0: no profile")
     p.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    for item in args.overrides:
+        key = item.split("=", 1)[0].strip()
+        if key in OWN_FLAGS:  # the child appends its own value, which would silently win
+            p.error(f"{item!r}: set {key} with {OWN_FLAGS[key]}, not as an override")
+    return args
+
+
+# config keys this script sets from its own flags (after the positional overrides)
+OWN_FLAGS = {"model.remat": "--remat (a comma-separated list; each policy runs in its own child)",
+             "train.batch_size": "--batch"}
 
 
 # ----------------------------------------------------------------------------- FLOPs
@@ -154,7 +166,8 @@ def run_child(args) -> dict:
     device = jax.devices()[0]
     phase(f"device {device.device_kind} ({device.platform}); building the train step")
     result = {"remat": remat, "config": cfg.name, "batch": args.batch, "device": device.device_kind,
-              "platform": device.platform, "num_devices": jax.device_count(), "dtype": cfg.model.dtype}
+              "platform": device.platform, "num_devices": jax.device_count(), "dtype": cfg.model.dtype,
+              "mu_dtype": cfg.train.mu_dtype, "cast_params": cfg.train.cast_params}
     policy = MotionWeavePolicy(cfg)
     mesh = shd.mesh_from_config(cfg.train)
     result["mesh"] = dict(mesh.shape)
