@@ -1,0 +1,186 @@
+"""Train-step options, all off by default: model.remat="dots_attn", train.cast_params="bf16_kernels",
+train.mu_dtype="bfloat16" (their structure: tests/test_remat_attention.py for dots_attn).
+
+The numerics test compiles the tiny policy's loss and gradients twice (bf16 compute, scanned towers
+as in configs/full.py; the baseline variant without AIMG and HRC, which are never remat'd, halves
+the compile time): today's defaults (remat none, no cast) and both options at once (remat dots_attn,
+cast_params bf16_kernels). They agree bit for bit, which neither option could reach by a compensating
+error of the other: remat only changes what is recomputed, and the early cast produces the same
+bfloat16 values the modules would make. (One compile per option on its own would add ~7 s on 2 CPU
+cores; both comparisons were exact when run separately.)
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+from mw_jax import param_cast
+from mw_jax import sharding as shd
+from mw_jax import training
+from mw_jax.config import ConfigError, load_config
+from mw_jax.policy import MotionWeavePolicy
+from mw_jax.sharding import path_name
+
+FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
+BF16_SCANNED = ["model.dtype=bfloat16", "model.scan_layers=true"]
+BF16 = np.dtype(jnp.bfloat16)
+
+
+def _random_params(policy, seed=0):
+    """Random float32 values of the policy's parameter shapes (no init compile; unlike the
+    zero-initialised adaLN and output layers of a real init, every gradient is non-zero)."""
+    rng = np.random.default_rng(seed)
+    shapes = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    return jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(size=s.shape) * 0.1, jnp.float32), shapes)
+
+
+def _batch(policy):
+    return {k: jnp.asarray(v) for k, v in policy.fake_batch(2, seed=0).items()}
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_options_are_validated_by_name():
+    cfg = load_config("tiny")
+    assert (cfg.model.remat, cfg.train.mu_dtype, cfg.train.cast_params) == ("none", "float32", "none")
+    ok = load_config("tiny", ["model.remat=dots_attn", "train.mu_dtype=bfloat16", "train.cast_params=bf16_kernels"])
+    assert (ok.model.remat, ok.train.mu_dtype, ok.train.cast_params) == ("dots_attn", "bfloat16", "bf16_kernels")
+    for item, match in (("model.remat=dots_attention", r"model.remat .*'dots_attn'.*got 'dots_attention'"),
+                        ("train.mu_dtype=float16", r"train.mu_dtype must be 'float32' or 'bfloat16', got 'float16'"),
+                        ("train.cast_params=all", r"train.cast_params must be 'none' or 'bf16_kernels', got 'all'")):
+        with pytest.raises(ConfigError, match=match):
+            load_config("tiny", [item])
+
+
+def test_bench_refuses_overrides_its_own_flags_set():
+    from bench import train_step
+
+    assert train_step.parse_args(["--remat", "dots,dots_attn", "train.mu_dtype=bfloat16"]).remat == "dots,dots_attn"
+    for item in ("model.remat=dots_attn", "train.batch_size=4"):
+        with pytest.raises(SystemExit):
+            train_step.parse_args([item])
+
+
+# ----------------------------------------------------------------------------- mu_dtype
+
+
+def test_bf16_first_moment_is_sharded_by_the_rules():
+    cfg = load_config("tiny", ["train.mu_dtype=bfloat16"])
+    policy = MotionWeavePolicy(cfg)
+    rules = shd.fsdp_rules(min_size=256)  # as tests/test_sharding.py: tiny arrays are split too
+    ts = training.make_train_step(policy, cfg, shd.make_mesh(2, 4), rules, FAST_CPU_COMPILE)
+    rng = np.random.default_rng(0)
+    params = jax.tree_util.tree_map(lambda s: rng.normal(size=s.shape).astype(np.float32), ts.state_shapes.params)
+    state = ts.init_from_params(params, jax.random.PRNGKey(0))
+    expected = shd.partition_specs(ts.state_shapes, ts.mesh, rules)
+    expected = [_norm(s) for s in jax.tree_util.tree_leaves(expected.opt_state, is_leaf=lambda x: isinstance(x, P))]
+    # what the step's update returns (abstractly: the step's out_shardings place it as the rules say)
+    after = jax.eval_shape(ts.optimizer.update, state.params, state.opt_state, state.params)[1]
+    for opt in (state.opt_state, ts.state_shapes.opt_state, after):
+        adam = opt[1][0]  # chain(clip, adamw): adamw's scale_by_adam state
+        assert {x.dtype for x in jax.tree_util.tree_leaves(adam.mu)} == {BF16}
+        assert {x.dtype for x in jax.tree_util.tree_leaves(adam.nu)} == {np.dtype(np.float32)}
+    # placement is what the rules say, for the bfloat16 moment as for the rest
+    assert [_norm(x.sharding.spec) for x in jax.tree_util.tree_leaves(state.opt_state)] == expected
+    assert _norm(state.opt_state[1][0].mu["vlm"]["decoder"]["embed_tokens"]["embedding"].sharding.spec) == ("fsdp",)
+    default = jax.eval_shape(training.make_optimizer(load_config("tiny").train)[0].init, params)[1][0]
+    assert {x.dtype for x in jax.tree_util.tree_leaves(default.mu)} == {np.dtype(np.float32)}
+
+
+def _norm(spec):
+    spec = tuple(spec)
+    while spec and spec[-1] is None:
+        spec = spec[:-1]
+    return spec
+
+
+# ----------------------------------------------------------------------------- cast_params
+
+
+def test_cast_on_use_mask_rules():
+    bf = jnp.bfloat16
+
+    def f(p, x):
+        y = x @ p["once"].astype(bf)
+        y = y + x @ p["twice"].astype(bf) + x @ p["twice"].astype(bf)  # cotangents summed: stays f32
+        y = y + (x.astype(jnp.float32) @ p["f32"]).astype(bf)
+        y = y + jax.checkpoint(lambda w: x @ w.astype(bf))(p["remat"])
+        y = y + jax.jit(lambda w: x @ w.astype(bf))(p["jit"])
+        y, _ = jax.lax.scan(lambda c, w: (c + x @ w.astype(bf), None), y, p["xs"])
+        y, _ = jax.lax.scan(lambda c, _: (c + x @ p["const"].astype(bf), None), y, None, length=2)
+        return y.sum(), p["returned"].astype(bf)
+
+    w = jnp.zeros((4, 4), jnp.float32)
+    p = {k: w for k in ("once", "twice", "f32", "remat", "jit", "const", "returned")}
+    p.update(xs=jnp.zeros((3, 4, 4), jnp.float32), unused=w, int=jnp.zeros((4,), jnp.int32))
+    mask = param_cast.cast_on_use_mask(f, p, jnp.zeros((2, 4), bf))
+    cast = {k for k, m in mask.items() if m}
+    assert cast == {"once", "remat", "jit", "xs", "returned"}, cast
+
+
+def _scan_xs_dtypes(jaxpr):
+    out = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan":
+            first = eqn.params["num_consts"] + eqn.params["num_carry"]
+            out += [v.aval.dtype for v in eqn.invars[first:]]
+    return out
+
+
+def test_cast_params_mask_of_the_tiny_policy():
+    """What the model casts itself (kernels, embeddings, bf16 Dense biases, RMSNorm and layer scales)
+    is cast; what it computes in float32 is not; and the cast happens before the scans."""
+    policy = MotionWeavePolicy(load_config("tiny", [*BF16_SCANNED, "model.remat=dots_attn"]))
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    batch = _batch(policy)
+    key = jax.random.PRNGKey(0)
+    mask = param_cast.cast_on_use_mask(policy.compute_loss, params, batch, key)
+    by_name = {path_name(p): m for p, m in jax.tree_util.tree_flatten_with_path(mask)[0]}
+    cast = ["vlm/vision/layers/attention/q_proj/kernel", "vlm/vision/layers/attention/q_proj/bias",
+            "vlm/vision/layers/mlp/fc2/kernel", "vlm/vision/layers/lambda_1", "vlm/vision/patch_embedding/kernel",
+            "vlm/vision/position_embedding", "vlm/projector/linear_1/kernel", "vlm/decoder/embed_tokens/embedding",
+            "vlm/decoder/layers/self_attn/o_proj/kernel", "vlm/decoder/layers/mlp/down_proj/kernel",
+            "vlm/decoder/layers/input_layernorm/scale", "vlm/decoder/norm/scale", "vlm/action_queries",
+            "dit/blocks/attn/query/kernel", "dit/blocks/fc1/kernel", "hrc/mha/out/kernel", "aimg/proj_v/linear/kernel"]
+    f32 = ["vlm/vision/layers/layernorm_before/scale", "vlm/vision/layers/layernorm_after/bias",
+           "vlm/projector/layer_norm/scale", "proprio/fc1/kernel", "dit/blocks/adaln/kernel", "dit/time_fc1/kernel",
+           "dit/action_out/kernel", "dit/action_pos", "hrc/proj_g/kernel", "aimg/horizon_embed"]
+    assert {k: by_name[k] for k in cast + f32} == {**{k: True for k in cast}, **{k: False for k in f32}}
+
+    def fwd(p):
+        return policy.compute_loss(param_cast.cast_leaves(p, mask), batch, key)
+
+    stacked_cast = sum(m for n, m in by_name.items() if "/layers/" in n or "/blocks/" in n)
+    assert BF16 not in _scan_xs_dtypes(jax.make_jaxpr(lambda p: policy.compute_loss(p, batch, key))(params).jaxpr)
+    assert _scan_xs_dtypes(jax.make_jaxpr(fwd)(params).jaxpr).count(BF16) == stacked_cast > 30
+
+    f32_policy = MotionWeavePolicy(load_config("tiny", ["model.scan_layers=true"]))
+    f32_mask = param_cast.cast_on_use_mask(f32_policy.compute_loss, params, batch, key)
+    assert not any(jax.tree_util.tree_leaves(f32_mask))  # float32 compute: nothing to cast
+
+
+def test_dots_attn_and_cast_params_keep_loss_and_gradients():
+    base = [*BF16_SCANNED, "model.use_aimg=false", "model.use_hrc=false"]
+    variants = {"defaults": [], "dots_attn+cast": ["model.remat=dots_attn", "train.cast_params=bf16_kernels"]}
+    results = {}
+    params = batch = None
+    for name, overrides in variants.items():
+        cfg = load_config("tiny", base + overrides)
+        policy = MotionWeavePolicy(cfg)
+        if params is None:
+            params, batch = _random_params(policy), _batch(policy)
+        grad_fn = jax.jit(training.make_grad_fn(policy, cfg), compiler_options=FAST_CPU_COMPILE)
+        results[name] = jax.device_get(grad_fn(params, batch, jax.random.PRNGKey(3)))
+    (loss, _), grads = results["defaults"]
+    (loss2, _), grads2 = results["dots_attn+cast"]
+    assert np.isfinite(loss) and loss > 0
+    assert float(loss2) == float(loss)
+    assert jax.tree_util.tree_structure(grads2) == jax.tree_util.tree_structure(params)
+    for p, a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(grads),
+                       jax.tree_util.tree_leaves(grads2)):
+        assert b.dtype == np.float32 and b.shape == p.shape
+        assert np.abs(a).max() > 0  # random params: every leaf gets a gradient
+        np.testing.assert_array_equal(b, a)
