@@ -17,6 +17,11 @@
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows)
+#   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
+#      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
+#      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
+#      cuDNN ViT attention), then tests/test_remat_attention.py on the GPU's jax (the fused-kernel
+#      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
 # No PyTorch peer (its rows are in docs/PERFORMANCE.md from the suite runs). Each part under
@@ -48,6 +53,11 @@ parts() {
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$S/machine.txt" 2>&1
   git rev-parse --short HEAD >> "$S/machine.txt" 2>/dev/null
   date -u +%FT%TZ >> "$S/machine.txt"
+  want options && part train_step_options 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
+    --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn
+  want options && part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
+    --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels
+  want options && part test_remat_attention 120 "$PY" -m pytest -q -x tests/test_remat_attention.py
   want masks && part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-}
   want cudnn && part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn
@@ -68,7 +78,7 @@ parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
 tar czf "$OUT/short.tgz" -C "$S" .
 cat "$S/machine.txt"
-for f in masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned train_step latency_cudnn; do
+for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done
