@@ -172,7 +172,8 @@ class LayerNorm(nn.Module):
         return y.astype(self.dtype)
 
 
-def self_attention(q, k, v, scale: float, implementation: str | None = None, pad_odd: bool | None = None):
+def self_attention(q, k, v, scale: float, implementation: str | None = None, pad_odd: bool | None = None,
+                   valid_len: int | None = None):
     """Bidirectional attention; q, k, v (B, T, H, Dh) -> (B, T, H, Dh).
 
     ``jax.nn.dot_product_attention`` with ``implementation``. cuDNN's fused attention refuses
@@ -183,15 +184,25 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
     through ``key_value_seq_lengths`` and the padded query row dropped: the result equals the
     unpadded attention (tests/test_attention_impl.py checks values and gradients).
 
+    ``valid_len`` < T: the sequence is already padded (:class:`InternViT` pads its tokens once
+    for the whole tower, not in every layer); keys from ``valid_len`` on are masked out and
+    nothing is padded or dropped here (the padded query rows come out as well, finite).
+
     The XLA path's output is named for remat "dots_attn" (:func:`mw_jax.attention.name_attention_out`);
     the fused kernels' residuals are saved by :func:`fused_attention_saveable` instead.
     """
+    b, t = q.shape[:2]
+    if valid_len is not None and not 0 < valid_len <= t:
+        raise ValueError(f"valid_len must be in 1..{t} (the sequence length), got {valid_len}")
     if implementation == "pallas":
-        return pallas_self_attention(q, k, v, scale)
+        return pallas_self_attention(q, k, v, scale, valid_len=valid_len)
     if pad_odd is None:
         pad_odd = implementation == "cudnn"
     name = (lambda o: o) if implementation == "cudnn" else name_attention_out  # noqa: E731
-    b, t = q.shape[:2]
+    if valid_len is not None and valid_len < t:
+        lengths = jnp.full((b,), valid_len, jnp.int32)
+        return name(jax.nn.dot_product_attention(q, k, v, scale=scale, key_value_seq_lengths=lengths,
+                                                 implementation=implementation))
     if not (pad_odd and t % 2):
         return name(jax.nn.dot_product_attention(q, k, v, scale=scale, implementation=implementation))
     pad = ((0, 0), (0, 1), (0, 0), (0, 0))
@@ -207,7 +218,8 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
 PALLAS_BLOCK = 64
 
 
-def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, interpret: bool | None = None):
+def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, interpret: bool | None = None,
+                          valid_len: int | None = None):
     """Bidirectional flash attention through JAX's Pallas GPU kernel (Triton); q, k, v
     (B, T, H, Dh) -> (B, T, H, Dh).
 
@@ -216,7 +228,8 @@ def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, inte
     backward (``jax.experimental.pallas.ops.gpu.attention.mha``, a custom VJP). The kernel tiles
     the sequence in blocks, so T is padded to a multiple of ``block`` and the padding is kept
     out of every real query's softmax by segment ids (real tokens 1, padding 0); the padded
-    query rows are dropped. ``interpret`` (default: on a CPU backend) runs the same kernel
+    query rows are dropped. ``valid_len`` < T: T is already padded; the keys from ``valid_len``
+    on get segment id 0 too. ``interpret`` (default: on a CPU backend) runs the same kernel
     through the Pallas interpreter, which is how the CPU tests check it. On a GPU the kernel
     is a custom call with no SPMD partitioning rule (mw_jax registers none), so under a mesh
     that shards the batch XLA may replicate its operands; it is meant for one device per model
@@ -234,7 +247,8 @@ def pallas_self_attention(q, k, v, scale: float, block: int = PALLAS_BLOCK, inte
     tp = -(-t // block) * block
     pad = ((0, 0), (0, tp - t), (0, 0), (0, 0))
     qp, kp, vp = (jnp.pad(a, pad) for a in (q, k, v))
-    segments = jnp.broadcast_to((jnp.arange(tp) < t).astype(jnp.int32), (b, tp))
+    valid = t if valid_len is None else valid_len
+    segments = jnp.broadcast_to((jnp.arange(tp) < valid).astype(jnp.int32), (b, tp))
     bwd = min(32, block)
     sizes = pallas_attention.BlockSizes(block_q=block, block_k=block, block_q_dkv=bwd, block_kv_dkv=bwd,
                                         block_q_dq=bwd, block_kv_dq=bwd)
@@ -259,7 +273,9 @@ class VisionAttention(nn.Module):
             q = RMSNorm(1e-6, name="q_norm")(q)
             k = RMSNorm(1e-6, name="k_norm")(k)
         q, k, v = (a.reshape(b, t, h, c // h) for a in (q, k, v))
-        o = self_attention(q, k, v, (c // h) ** -0.5, self.cfg.attention_impl)
+        real = 1 + self.cfg.grid ** 2  # more rows than that: InternViT padded the tower's tokens
+        o = self_attention(q, k, v, (c // h) ** -0.5, self.cfg.attention_impl,
+                           valid_len=real if t > real else None)
         return dense(c, self.dtype, "projection_layer")(o.reshape(b, t, c))
 
 
@@ -300,12 +316,20 @@ class InternViT(nn.Module):
       cfg: VisionConfig.
       dtype: compute dtype (params stay float32).
       remat: "none" | "full" | "dots" | "dots_attn" (:func:`remat_block`), applied to every block.
+      pad_odd: pad an odd token count (1 + g*g) by one row once, before the first block, and drop
+        it after the last; every layer's attention masks the padded key (``valid_len``). Default
+        (None): on for cuDNN attention, which cannot train on an odd length. Without it, each
+        layer's :func:`self_attention` pads its q, k, v and drops its output row: copies of the
+        (B, T, H, Dh) tensors in every layer's forward, recompute and backward. The padded row
+        never reaches a real token (its key is masked, and it is dropped), so the output and the
+        gradients are those of the unpadded tower (tests/test_attention_impl.py).
     """
 
     cfg: VisionConfig
     dtype: Any = jnp.float32
     remat: str = "none"
     scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at layers/... with a layer axis
+    pad_odd: bool | None = None
 
     def setup(self):
         c, p, g = self.cfg.hidden_size, self.cfg.patch_size, self.cfg.grid
@@ -332,9 +356,13 @@ class InternViT(nn.Module):
         x = x.reshape(b, -1, x.shape[-1])
         cls = jnp.broadcast_to(self.cls_token.astype(self.dtype), (b, 1, x.shape[-1]))
         x = jnp.concatenate([cls, x], axis=1) + self.position_embedding.astype(self.dtype)
+        t = x.shape[1]
+        pad_odd = self.cfg.attention_impl == "cudnn" if self.pad_odd is None else self.pad_odd
+        if pad_odd and t % 2:
+            x = jnp.pad(x, ((0, 0), (0, 1), (0, 0)))
         if self.scan:
             x, _ = self.layers(x)
-            return x
-        for layer in self.layers:
-            x = constrain(layer(x), ("batch", "seq", "embed"))
-        return x
+        else:
+            for layer in self.layers:
+                x = constrain(layer(x), ("batch", "seq", "embed"))
+        return x[:, :t]

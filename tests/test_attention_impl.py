@@ -142,3 +142,63 @@ def test_pallas_setting_runs_the_scanned_rematerialised_vit():
                                rtol=1e-4, atol=1e-5)
     with pytest.raises(Exception, match="attention_impl must be"):
         load_config("tiny", ["model.vision.attention_impl=flash"])
+
+
+def test_tower_padding_is_exact(monkeypatch):
+    """InternViT's pad_odd (the default for cuDNN): one padded token for the whole tower, masked
+    in every layer's attention and dropped at the end, gives the unpadded tower's output and
+    parameter gradients (here with XLA attention, which takes the same key_value_seq_lengths;
+    the scanned, rematerialised tower of the training configs)."""
+    scan = True
+    cfg = dataclasses.replace(load_config("tiny").model.vision, attention_impl="xla")
+    assert (1 + cfg.grid ** 2) % 2 == 1  # an odd token count, so pad_odd pads
+    x = jax.random.uniform(jax.random.key(6), (2, cfg.image_size, cfg.image_size, 3), jnp.float32)
+    w = jax.random.normal(jax.random.key(7), (2, 1 + cfg.grid ** 2, cfg.hidden_size), jnp.float32)
+    params = InternViT(cfg, jnp.float32, "dots", scan=scan, pad_odd=False).init(jax.random.key(0), x)
+
+    def value_and_grad(pad_odd):
+        vit = InternViT(cfg, jnp.float32, "dots", scan=scan, pad_odd=pad_odd)
+        return jax.jit(jax.value_and_grad(lambda p: jnp.sum(vit.apply(p, x) * w)))(params)
+
+    plain, padded = value_and_grad(False), value_and_grad(True)
+    np.testing.assert_allclose(float(padded[0]), float(plain[0]), rtol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(plain[1]), jax.tree_util.tree_leaves(padded[1])):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+    # the check can fail: the same padded tower without the key mask is off by far more than
+    # the tolerance above (the padded key enters every real token's softmax)
+    import mw_jax.vision as vision
+
+    real = vision.self_attention
+    monkeypatch.setattr(vision, "self_attention",
+                        lambda q, k, v, scale, impl=None, pad_odd=None, valid_len=None: real(q, k, v, scale, impl))
+    leaked = value_and_grad(True)[0]
+    assert abs(float(leaked) - float(plain[0])) > 1e-5 * abs(float(plain[0])), (float(leaked), float(plain[0]))
+
+
+def _pads_in_scan_bodies(jaxpr, inside=False) -> int:
+    from mw_jax.vision import _sub_jaxprs
+
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += int(inside and eqn.primitive.name == "pad")
+        n += sum(_pads_in_scan_bodies(j, inside or eqn.primitive.name == "scan") for j in _sub_jaxprs(eqn.params))
+    return n
+
+
+def test_cudnn_tower_is_padded_once_not_in_every_layer(monkeypatch):
+    """With cuDNN attention the scanned, rematerialised tower's gradient has no pad inside the
+    layer scan (forward, recompute or backward): the tower pads once. With pad_odd=False each
+    layer pads its q, k, v instead. Traced only (a CPU jax gets a cuDNN version to report)."""
+    from jax._src.cudnn import fused_attention_stablehlo as fa
+
+    if not ON_GPU:
+        monkeypatch.setattr(fa, "check_cudnn_version", lambda: 91000)
+    cfg = dataclasses.replace(load_config("tiny").model.vision, attention_impl="cudnn")
+    x = jax.ShapeDtypeStruct((2, cfg.image_size, cfg.image_size, 3), jnp.float32)
+    counts = {}
+    for pad_odd in (None, False):
+        vit = InternViT(cfg, jnp.bfloat16, "dots", scan=True, pad_odd=pad_odd)
+        params = jax.eval_shape(vit.init, jax.random.key(0), x)
+        grad = jax.grad(lambda p, x: jnp.sum(jnp.square(vit.apply(p, x).astype(jnp.float32))))
+        counts[pad_odd] = _pads_in_scan_bodies(jax.make_jaxpr(grad)(params, x).jaxpr)
+    assert counts[None] == 0 and counts[False] >= 3, counts
