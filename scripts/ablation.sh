@@ -33,13 +33,14 @@ steps=${1:-3000}; shift || true
 variants=${VARIANTS:-"baseline aimg_no_lmotion aimg aimg_hrc"}
 episodes=${EVAL_EPISODES:-25}
 py=${PYTHON:-python3}
-# one persistent XLA cache for every process: a resumed run (RESUME=1, a second call on the same
-# machine) and a later evaluation call reuse what earlier processes compiled (on an H100 the
-# first 100 steps of four concurrent runs took ~140 s against ~19 s at the steady rate: compile
-# and start-up)
-export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-${TMPDIR:-/tmp}/mw_jax_xla_cache}
 config=${CONFIG:-configs/small.py}
 root=${ROOT:-runs/ablation}
+# one persistent XLA cache for every process, beside the runs it serves: a resumed run (RESUME=1,
+# a second call on the same machine) and a later evaluation call reuse what earlier processes
+# compiled. H100, tenth session: the first 100 steps of four concurrent runs took ~140-200 s
+# (0.5-0.7 steps/s) against ~19 s at the steady rate; resumed with this cache, ~10-20 s
+case $root in /*) cache_default=$root/xla_cache ;; *) cache_default=$PWD/$root/xla_cache ;; esac
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-$cache_default}
 mkdir -p "$root"
 n=$(echo $variants | wc -w)
 cores=$(nproc)

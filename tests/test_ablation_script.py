@@ -20,7 +20,7 @@ def _run(tmp_path, *extra_env, phases=None, steps=6):
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_force_host_platform_device_count=8", "")  # one device, as on a GPU host
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    env["TMPDIR"] = str(tmp_path)  # the script's default XLA cache lands under it
+    env["TMPDIR"] = str(tmp_path)
     env.update(dict(extra_env))
     if phases:
         env["PHASES"] = phases
@@ -44,7 +44,7 @@ def test_ablation_script_trains_and_evaluates_every_variant_at_one_step(tmp_path
         rows = [json.loads(line) for line in (tmp_path / "runs" / v / "metrics.jsonl").read_text().splitlines()]
         assert max(row.get("step", 0) for row in rows) == 6
     # every process shared one persistent XLA cache, so a later call on the machine compiles less
-    assert any((tmp_path / "mw_jax_xla_cache").iterdir())
+    assert any((tmp_path / "runs" / "xla_cache").iterdir())  # the script's default cache, beside the runs
 
     # a second lease with PHASES=eval evaluates only what is missing
     (tmp_path / "runs" / "aimg_hrc" / "eval" / "results.json").unlink()
