@@ -20,7 +20,8 @@
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
 #      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
 #      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
-#      cuDNN ViT attention), then tests/test_remat_attention.py on the GPU's jax (the fused-kernel
+#      cuDNN ViT attention), then tests/test_remat_attention.py and test_attention_impl.py on the
+#      GPU's jax (its GPU-only cuDNN/Pallas checks cover the tower padding; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
@@ -57,7 +58,7 @@ parts() {
     --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn
   want options && part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
     --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels
-  want options && part test_remat_attention 120 "$PY" -m pytest -q -x tests/test_remat_attention.py
+  want options && part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py
   want masks && part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-}
   want cudnn && part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn
