@@ -39,6 +39,15 @@ MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
 CAST_PARAMS = ("none", "bf16_kernels")  # train.cast_params
 
 
+def check_train_options(train) -> None:
+    """ConfigError naming the key and value for an unknown train.mu_dtype or train.cast_params
+    (validate() calls it; so do the optimizer and the grad function, which take a TrainConfig)."""
+    if train.mu_dtype not in MU_DTYPES:
+        raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train.mu_dtype!r}")
+    if train.cast_params not in CAST_PARAMS:
+        raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {train.cast_params!r}")
+
+
 # ----------------------------------------------------------------------------- model
 
 
@@ -301,10 +310,7 @@ def validate(cfg: Config) -> None:
             f"data.mask_resolution={cfg.data.mask_resolution} must be a multiple of the visual "
             f"token grid {m.visual_grid}"
         )
-    if cfg.train.mu_dtype not in MU_DTYPES:
-        raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {cfg.train.mu_dtype!r}")
-    if cfg.train.cast_params not in CAST_PARAMS:
-        raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {cfg.train.cast_params!r}")
+    check_train_options(cfg.train)
     if cfg.eval.execute_steps > m.action_horizon:
         raise ConfigError("eval.execute_steps must be <= model.action_horizon")
 

@@ -43,7 +43,7 @@ from jax.sharding import Mesh
 
 from mw_jax import param_cast
 from mw_jax import sharding as shd
-from mw_jax.config import CAST_PARAMS, MU_DTYPES, Config, ConfigError
+from mw_jax.config import Config, ConfigError, check_train_options
 
 log = logging.getLogger(__name__)
 
@@ -108,8 +108,7 @@ def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Sched
     the float32 moment, then casts it for storage). The second moment stays float32.
     """
     schedule = make_schedule(train_cfg)
-    if train_cfg.mu_dtype not in MU_DTYPES:
-        raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train_cfg.mu_dtype!r}")
+    check_train_options(train_cfg)
     mu_dtype = None if train_cfg.mu_dtype == "float32" else jnp.dtype(train_cfg.mu_dtype)
     decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)  # noqa: E731
     parts = []
@@ -130,9 +129,8 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
     one more in the remat recompute. Loss and gradients are the same values
     (tests/test_step_options.py); the bfloat16 copies live through the whole forward and backward.
     """
+    check_train_options(cfg.train)
     mode = cfg.train.cast_params
-    if mode not in CAST_PARAMS:
-        raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {mode!r}")
 
     def grad_fn(params, batch, rng):
         if mode == "none":

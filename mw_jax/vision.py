@@ -206,11 +206,8 @@ def self_attention(q, k, v, scale: float, implementation: str | None = None, pad
     if not (pad_odd and t % 2):
         return name(jax.nn.dot_product_attention(q, k, v, scale=scale, implementation=implementation))
     pad = ((0, 0), (0, 1), (0, 0), (0, 0))
-    qp, kp, vp = (jnp.pad(a, pad) for a in (q, k, v))
-    lengths = jnp.full((b,), t, jnp.int32)
-    o = jax.nn.dot_product_attention(qp, kp, vp, scale=scale, key_value_seq_lengths=lengths,
-                                     implementation=implementation)
-    return name(o[:, :t])
+    o = self_attention(*(jnp.pad(a, pad) for a in (q, k, v)), scale, implementation, valid_len=t)
+    return o[:, :t]  # (an XLA output is named inside, before the slice; cuDNN names nothing)
 
 
 # Block sizes of the Pallas (Triton) flash attention: forward 64 x 64, backward 32 x 32 tiles;

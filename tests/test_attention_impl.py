@@ -149,15 +149,14 @@ def test_tower_padding_is_exact(monkeypatch):
     in every layer's attention and dropped at the end, gives the unpadded tower's output and
     parameter gradients (here with XLA attention, which takes the same key_value_seq_lengths;
     the scanned, rematerialised tower of the training configs)."""
-    scan = True
     cfg = dataclasses.replace(load_config("tiny").model.vision, attention_impl="xla")
     assert (1 + cfg.grid ** 2) % 2 == 1  # an odd token count, so pad_odd pads
     x = jax.random.uniform(jax.random.key(6), (2, cfg.image_size, cfg.image_size, 3), jnp.float32)
     w = jax.random.normal(jax.random.key(7), (2, 1 + cfg.grid ** 2, cfg.hidden_size), jnp.float32)
-    params = InternViT(cfg, jnp.float32, "dots", scan=scan, pad_odd=False).init(jax.random.key(0), x)
+    params = InternViT(cfg, jnp.float32, "dots", scan=True, pad_odd=False).init(jax.random.key(0), x)
 
     def value_and_grad(pad_odd):
-        vit = InternViT(cfg, jnp.float32, "dots", scan=scan, pad_odd=pad_odd)
+        vit = InternViT(cfg, jnp.float32, "dots", scan=True, pad_odd=pad_odd)
         return jax.jit(jax.value_and_grad(lambda p: jnp.sum(vit.apply(p, x) * w)))(params)
 
     plain, padded = value_and_grad(False), value_and_grad(True)
