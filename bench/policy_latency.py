@@ -2,7 +2,8 @@
 
   python bench/policy_latency.py [--config full] [--batch 1,25] [--iters 30] [--warmup 3]
                                  [--num-steps 10] [--dtype bfloat16] [--param-dtype bfloat16]
-                                 [--breakdown] [--json PATH] [key=value ...]
+                                 [--breakdown] [--profile-calls N] [--profile-dir DIR]
+                                 [--json PATH] [key=value ...]
 
 One call = VLM forward once (InternViT on the 448 px resize, projector, Qwen2 over the
 prompt + 4 action queries), AIMG, HRC, then ``--num-steps`` Euler steps of the DiT inside
@@ -16,7 +17,9 @@ copies, tokenisation and proprio normalisation are not in the numbers.
 Timing: AOT-compiled (``.lower().compile()``, compile time reported separately), 3 warm-up
 calls, then ``--iters`` calls each ended by ``block_until_ready``; median and p90.
 ``--breakdown`` also times the encoder alone (VLM + AIMG + HRC), so the DiT steps cost
-about (total - encode).
+about (total - encode). ``--profile-calls N`` then traces N more calls with jax.profiler and
+prints where the device time goes (bench/xprof_summary.py, components by Flax scope): its
+"idle" share of the window is the time the device waits between kernels, the launch cost.
 """
 
 from __future__ import annotations
@@ -83,6 +86,9 @@ def main(argv=None):
     ap.add_argument("--dtype", default="bfloat16", help="compute dtype (model.dtype)")
     ap.add_argument("--param-dtype", default="bfloat16", help="comma list of float32, bfloat16")
     ap.add_argument("--breakdown", action="store_true", help="also time the encoder alone")
+    ap.add_argument("--profile-calls", type=int, default=0,
+                    help="after timing each row, trace this many calls and summarise them; 0: no profile")
+    ap.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one, removed)")
     ap.add_argument("--json", default=None)
     ap.add_argument("overrides", nargs="*", help="config overrides key=value")
     a = ap.parse_args(argv)
@@ -127,6 +133,10 @@ def main(argv=None):
                 ets, _ = time_calls(enc, (params, obs), a.iters, a.warmup)
                 row["encode_ms"] = 1e3 * statistics.median(ets)
                 row["dit_step_ms"] = (row["median_ms"] - row["encode_ms"]) / a.num_steps
+            if a.profile_calls > 0:
+                prof = profile_calls(compiled, (params, obs, rng), a.profile_calls,
+                                     a.profile_dir and f"{a.profile_dir}/{pd}_b{B}", f"{pd} params, batch {B}")
+                row["profile"] = {k: v for k, v in prof.items() if k != "top_kernels"}
             rep["rows"].append(row)
             print("row:", json.dumps(row), flush=True)
             if a.json:
@@ -136,6 +146,37 @@ def main(argv=None):
     if a.json:
         Path(a.json).write_text(json.dumps(rep, indent=1))
     return rep
+
+
+def profile_calls(compiled, args, n: int, trace_dir: str | None, label: str) -> dict:
+    """Trace ``n`` calls of ``compiled``; the summary of bench/xprof_summary.py (printed).
+
+    A profiler failure (e.g. no CUPTI) is reported in the summary, never raised: the timings
+    of the row stand without it."""
+    import shutil
+    import tempfile
+
+    from bench import xprof_summary
+
+    tmp = trace_dir is None
+    trace_dir = trace_dir or tempfile.mkdtemp(prefix="mw_latency_profile_")
+    try:
+        with jax.profiler.trace(trace_dir):
+            for _ in range(n):
+                out = compiled(*args)
+            jax.block_until_ready(out)
+        summary = xprof_summary.summarize(xprof_summary.newest_xspace(trace_dir), compiled.as_text(),
+                                          steps=n, top=25, train=False)
+    except Exception as e:  # noqa: BLE001 - the profile is extra; the timings must survive it
+        summary = {"error": f"{type(e).__name__}: {e}"}
+        print(f"profile ({label}) failed: {summary['error']}", flush=True)
+    else:
+        print(f"profile ({label}), per call: " + xprof_summary.format_summary(summary), flush=True)
+    finally:
+        if tmp:
+            shutil.rmtree(trace_dir, ignore_errors=True)
+    summary.pop("xspace", None)
+    return summary
 
 
 def _program_gib(compiled) -> float | None:

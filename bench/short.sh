@@ -16,7 +16,8 @@
 #      capture each tower whole; the other candidate fix for the batch-1 gap to the compiled peer
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
-#      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows)
+#      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
+#      profile per batch (device idle share = launch cost; time by component)
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
 #      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
 #      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
@@ -72,8 +73,8 @@ parts() {
     model.vision.attention_impl=cudnn model.scan_layers=false
   want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145
-  want latency && part latency_cudnn 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
-    --param-dtype bfloat16 --breakdown --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn
+  want latency && part latency_cudnn 160 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
+    --param-dtype bfloat16 --breakdown --profile-calls 3 --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn
 }
 parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done

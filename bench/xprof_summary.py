@@ -84,10 +84,12 @@ def op_label(name: str) -> str:
     return name.strip().lstrip("%").split(" ")[0].split("=")[0]
 
 
-def component_of(op_name: str | None) -> str:
+def component_of(op_name: str | None, train: bool = True) -> str:
+    """The model part an op_name belongs to. ``train=False`` (an inference program, where no op
+    is under ``jvp``) skips the rule that counts ops outside the loss as the optimizer."""
     if not op_name:
         return "unmapped"
-    if "jvp(" not in op_name and "transpose(" not in op_name and op_name.startswith("jit("):
+    if train and "jvp(" not in op_name and "transpose(" not in op_name and op_name.startswith("jit("):
         # outside the differentiated loss: gradient clipping and the AdamW update (optax
         # names no scopes), e.g. jit(step_fn)/reduce_sum
         return "optimizer"
@@ -151,11 +153,12 @@ def union_ns(intervals) -> float:
     return total
 
 
-def summarize(path: str, hlo_text: str | None = None, steps: int = 1, top: int = 25) -> dict:
+def summarize(path: str, hlo_text: str | None = None, steps: int = 1, top: int = 25,
+              train: bool = True) -> dict:
     events, on_device, ops = kernel_events(path)
     if not events:
         raise ValueError(f"{path}: no events with an hlo_op stat (empty trace?)")
-    out = summarize_events(events, on_device, ops, hlo_text, steps, top)
+    out = summarize_events(events, on_device, ops, hlo_text, steps, top, train)
     out["xspace"] = path
     return out
 
@@ -175,7 +178,7 @@ class _OpAt:
 
 
 def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = None, steps: int = 1,
-                     top: int = 25) -> dict:
+                     top: int = 25, train: bool = True) -> dict:
     """The summary of :func:`summarize` from :func:`kernel_events`' lists.
 
     A kernel's component comes from its op_name, looked up by, in turn: its ``hlo_op`` stat,
@@ -208,7 +211,7 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         if names:
             op_name = lookup(hlo_op) or lookup(name) or (lookup(op_at(t0)) if ops else None)
             mapped += dur if op_name else 0.0
-            by_comp[component_of(op_name)] += dur
+            by_comp[component_of(op_name, train)] += dur
     ms = lambda ns: ns / 1e6 / steps  # noqa: E731 - per step, in ms
     return {
         "on_device": on_device, "steps": steps, "kernels": len(events) // steps,
@@ -251,9 +254,11 @@ def main(argv=None) -> int:
     p.add_argument("--hlo", help="the compiled module's text, for the per-component split")
     p.add_argument("--steps", type=int, default=1, help="steps inside the trace")
     p.add_argument("--top", type=int, default=25)
+    p.add_argument("--inference", action="store_true",
+                   help="an inference program: no optimizer component (nothing is under jvp)")
     a = p.parse_args(argv)
     hlo = open(a.hlo).read() if a.hlo else None
-    print(format_summary(summarize(newest_xspace(a.trace_dir), hlo, a.steps, a.top)))
+    print(format_summary(summarize(newest_xspace(a.trace_dir), hlo, a.steps, a.top, train=not a.inference)))
     return 0
 
 

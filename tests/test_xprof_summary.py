@@ -54,6 +54,10 @@ def test_component_of_op_names():
     assert xs.component_of("jit(step_fn)/transpose(jvp(MotionWeave))/dit/block_0/mul") == "dit"
     assert xs.component_of("jit(step_fn)/jvp(MotionWeave.encode)/proprio/fc1/dot_general") == "proprio"
     assert xs.component_of(None) == "unmapped"
+    # an inference program has no jvp anywhere: its ops are the model's, not the optimizer's
+    assert xs.component_of("jit(sample_actions)/while/body/dit/block_3/dot_general", train=False) == "dit"
+    assert xs.component_of("jit(sample_actions)/vlm/vision/layers/mul", train=False) == "vision"
+    assert xs.component_of("jit(sample_actions)/while/body/add", train=False) == "other"
 
 
 def test_gpu_style_kernels_map_by_name_and_by_enclosing_xla_op():
