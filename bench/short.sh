@@ -14,6 +14,10 @@
 #   4. unscanned: policy latency with cuDNN attention and the towers unrolled
 #      (model.scan_layers=false): no while loop over layers, so XLA's default command buffers
 #      capture each tower whole; the other candidate fix for the batch-1 gap to the compiled peer
+#   4b. unrolled: policy latency with cuDNN attention, the ten Euler steps and the DiT's 12 blocks
+#      unrolled (model.euler_unroll=true model.dit.scan_unroll=12; same params, towers still
+#      scanned), with --breakdown and a 3-call profile: the DiT alone out of any loop, so XLA's
+#      default command buffers can capture its ~1300 small kernels. Not in the default parts
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
@@ -71,6 +75,9 @@ parts() {
   want unscanned && part latency_unscanned "${SHORT_UNSCANNED_TIMEOUT:-300}" "$PY" bench/policy_latency.py --config "$CONFIG" \
     --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --json "$S/latency_unscanned.json" \
     model.vision.attention_impl=cudnn model.scan_layers=false
+  want unrolled && part latency_unrolled "${SHORT_UNROLLED_TIMEOUT:-240}" "$PY" bench/policy_latency.py --config "$CONFIG" \
+    --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --breakdown --profile-calls 3 \
+    --json "$S/latency_unrolled.json" model.vision.attention_impl=cudnn model.euler_unroll=true model.dit.scan_unroll=12
   want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145
   want latency && part latency_cudnn 160 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
@@ -80,7 +87,7 @@ parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
 tar czf "$OUT/short.tgz" -C "$S" .
 cat "$S/machine.txt"
-for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned train_step latency_cudnn; do
+for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done

@@ -132,6 +132,9 @@ class DiTConfig:
     # (default), "add" = added per horizon (needs num_queries == action_horizon),
     # "cross" = cross-attention in every block.
     condition: str = "prefix"
+    # unroll factor of the blocks' nn.scan under model.scan_layers (same params; >= depth:
+    # no loop left, so XLA can capture the ten sampling steps' blocks in CUDA graphs)
+    scan_unroll: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +168,10 @@ class ModelConfig:
     # run each tower's blocks under nn.scan (one compiled block per tower; stacked params,
     # mw_jax.scan) instead of an unrolled loop
     scan_layers: bool = False
+    # inference/latency knobs, no effect on the parameters: the unroll factor of the ViT's and
+    # decoder's nn.scan (>= num_layers: no loop), and the Euler sampling loop unrolled
+    scan_unroll: int = 1
+    euler_unroll: bool = False
 
     @property
     def num_visual_tokens(self) -> int:
@@ -279,6 +286,9 @@ def validate(cfg: Config) -> None:
         raise ConfigError("model.use_hrc=True needs model.use_aimg=True (HRC composes AIMG's M)")
     if m.visual_source not in ("decoder", "projector"):
         raise ConfigError(f"model.visual_source must be 'decoder' or 'projector', got {m.visual_source!r}")
+    for key, v in (("model.scan_unroll", m.scan_unroll), ("model.dit.scan_unroll", m.dit.scan_unroll)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
     if m.remat not in REMAT_POLICIES:
         raise ConfigError(f"model.remat must be one of {', '.join(map(repr, REMAT_POLICIES))}, got {m.remat!r}")
     if m.dtype not in ("float32", "bfloat16", "float16"):

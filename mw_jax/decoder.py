@@ -110,6 +110,7 @@ class Qwen2Decoder(nn.Module):
     dtype: Any = jnp.float32
     remat: str = "none"
     scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at layers/... with a layer axis
+    scan_unroll: int = 1  # the scan's unroll factor (same params; mw_jax.scan.scanned_blocks)
 
     def setup(self):
         c = self.cfg
@@ -118,7 +119,7 @@ class Qwen2Decoder(nn.Module):
         if self.scan:
             from mw_jax.scan import scanned_blocks
 
-            self.layers = scanned_blocks(Qwen2Block, self.remat, c.num_layers, 3)(c, self.dtype)
+            self.layers = scanned_blocks(Qwen2Block, self.remat, c.num_layers, 3, self.scan_unroll)(c, self.dtype)
         else:
             block = remat_block(Qwen2Block, self.remat)
             self.layers = [block(c, self.dtype) for _ in range(c.num_layers)]

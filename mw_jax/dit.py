@@ -103,7 +103,7 @@ class ActionDiT(nn.Module):
         if self.scan:
             from mw_jax.scan import scanned_blocks
 
-            blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, 2)(*block_args, name="blocks")
+            blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, 2, c_.scan_unroll)(*block_args, name="blocks")
             x, _ = blocks(x, c, cross_ctx)
         else:
             block = remat_block(DiTBlock, self.remat)

@@ -5,7 +5,8 @@
 
 Training draws tau from {1, ..., T} / T (T = 100, "100 training diffusion steps").
 Sampling integrates dx/dtau = v(x, tau) with ``num_steps`` Euler steps from tau = 1 to
-tau = 0 inside ``jax.lax.fori_loop`` (one compiled body however many steps).
+tau = 0 inside ``jax.lax.fori_loop`` (one compiled body however many steps; unrolled with
+``model.euler_unroll``).
 """
 
 from __future__ import annotations
@@ -41,10 +42,11 @@ def flow_matching_loss(velocity: Callable, actions, rng, num_train_timesteps: in
     return jnp.mean(jnp.square(v.astype(jnp.float32) - u))
 
 
-def euler_sample(velocity: Callable, noise, num_steps: int = 10):
+def euler_sample(velocity: Callable, noise, num_steps: int = 10, unroll: bool = False):
     """Integrate from tau = 1 (``noise``, (B,H,A)) to tau = 0 with Euler steps.
 
-    x <- x - dt * velocity(x, tau),  tau_k = 1 - k / num_steps.
+    x <- x - dt * velocity(x, tau),  tau_k = 1 - k / num_steps. ``unroll``: no loop in the
+    program (``num_steps`` copies of the body), the same values.
     """
     dt = 1.0 / num_steps
     batch = noise.shape[0]
@@ -53,4 +55,4 @@ def euler_sample(velocity: Callable, noise, num_steps: int = 10):
         tau = jnp.full((batch,), 1.0 - k * dt, jnp.float32)
         return x - dt * velocity(x, tau).astype(jnp.float32)
 
-    return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+    return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32), unroll=True if unroll else None)

@@ -175,7 +175,7 @@ class MotionWeavePolicy:
         def velocity(x, tau):
             return model.apply({"params": params}, x, tau, context, P, method=MotionWeave.velocity)
 
-        actions = euler_sample(velocity, noise, num_steps)
+        actions = euler_sample(velocity, noise, num_steps, unroll=m.euler_unroll)
         attention = None if logits is None else jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
         return {"actions": actions, "attention": attention}
 

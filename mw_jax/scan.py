@@ -28,7 +28,7 @@ from mw_jax.vision import remat_block
 STACKS = {"layers": "layers_", "blocks": "block_"}
 
 
-def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
+def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int, unroll: int = 1):
     """``nn.scan`` over ``length`` stacked copies of ``block_cls``.
 
     ``block_cls.__call__(x, *rest) -> x`` becomes ``module(x, *rest) -> (x, None)``: ``x``
@@ -36,8 +36,12 @@ def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
     as the unrolled loops do), the ``num_broadcast`` other arguments are the same for every
     layer. Parameters get a leading axis of size ``length``; each layer draws its own init
     RNG. ``remat`` wraps the block body ("none" | "full" | "dots" | "dots_attn";
-    mw_jax.vision.remat_block).
+    mw_jax.vision.remat_block). ``unroll`` is the scan's unroll factor (``lax.scan``): the
+    parameter layout is the same for every value; ``unroll >= length`` leaves no loop in the
+    program (a latency knob: the loop is what stops XLA's default CUDA-graph capture).
     """
+    if int(unroll) < 1:
+        raise ValueError(f"scan unroll must be >= 1, got {unroll!r}")
 
     class Step(block_cls):
         @nn.compact
@@ -47,7 +51,7 @@ def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int):
 
     Step.__name__ = Step.__qualname__ = f"Scanned{block_cls.__name__}"
     return nn.scan(remat_block(Step, remat, prevent_cse=False), variable_axes={"params": 0}, split_rngs={"params": True},
-                   in_axes=(nn.broadcast,) * num_broadcast, length=length)
+                   in_axes=(nn.broadcast,) * num_broadcast, length=length, unroll=min(int(unroll), length))
 
 
 def _layer_index(key: str, prefix: str) -> int | None:

@@ -327,6 +327,7 @@ class InternViT(nn.Module):
     remat: str = "none"
     scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at layers/... with a layer axis
     pad_odd: bool | None = None
+    scan_unroll: int = 1  # the scan's unroll factor (same params; mw_jax.scan.scanned_blocks)
 
     def setup(self):
         c, p, g = self.cfg.hidden_size, self.cfg.patch_size, self.cfg.grid
@@ -339,7 +340,8 @@ class InternViT(nn.Module):
         if self.scan:
             from mw_jax.scan import scanned_blocks
 
-            self.layers = scanned_blocks(VisionBlock, self.remat, self.cfg.num_layers, 0)(self.cfg, self.dtype)
+            self.layers = scanned_blocks(VisionBlock, self.remat, self.cfg.num_layers, 0,
+                                         self.scan_unroll)(self.cfg, self.dtype)
         else:
             block = remat_block(VisionBlock, self.remat)
             self.layers = [block(self.cfg, self.dtype) for _ in range(self.cfg.num_layers)]

@@ -84,9 +84,9 @@ class VLM(nn.Module):
     def setup(self):
         dtype = as_dtype(self.cfg.dtype)
         remat = self.cfg.remat if self.remat is None else self.remat
-        self.vision = InternViT(self.cfg.vision, dtype, remat, self.cfg.scan_layers)
+        self.vision = InternViT(self.cfg.vision, dtype, remat, self.cfg.scan_layers, scan_unroll=self.cfg.scan_unroll)
         self.projector = Projector(self.cfg, dtype)
-        self.decoder = Qwen2Decoder(self.cfg.decoder, dtype, remat, self.cfg.scan_layers)
+        self.decoder = Qwen2Decoder(self.cfg.decoder, dtype, remat, self.cfg.scan_layers, self.cfg.scan_unroll)
         self.action_queries = self.param("action_queries", nn.initializers.normal(0.02),
                                          (self.num_action_queries, self.cfg.decoder.hidden_size), jnp.float32)
 

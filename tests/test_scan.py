@@ -94,3 +94,39 @@ def test_scanned_policy_samples_what_the_unrolled_one_samples():
     is_ = jax.jit(ps.infer)(scan.stack_layers(params_u), obs, jax.random.PRNGKey(5))
     np.testing.assert_allclose(np.asarray(is_["actions"]), np.asarray(iu["actions"]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(is_["attention"]), np.asarray(iu["attention"]), atol=1e-6)
+
+
+def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
+    """The latency knobs (model.scan_unroll, model.dit.scan_unroll, model.euler_unroll) keep the
+    scanned parameter layout and the values, and leave no while loop in the sampling program
+    (the loop is what keeps XLA's default CUDA-graph capture out); partial unrolling keeps one."""
+    _, ps = _pair()
+    params = jax.jit(ps.init)(jax.random.PRNGKey(0))
+    obs = ps.fake_batch(2, seed=3)
+    knobs = ["model.scan_layers=true", "model.euler_unroll=true"]
+    cfg = load_config("tiny", [*knobs, "model.scan_unroll=64", "model.dit.scan_unroll=64"])
+    half = load_config("tiny", [*knobs, "model.scan_unroll=1", "model.dit.scan_unroll=64"])
+    pr, ph = MotionWeavePolicy(cfg), MotionWeavePolicy(half)
+    assert jax.tree_util.tree_structure(jax.eval_shape(pr.init, jax.random.PRNGKey(0))) == \
+        jax.tree_util.tree_structure(params)
+
+    lowered = {}
+
+    def hlo(pol):
+        lowered[pol] = jax.jit(pol.infer).lower(params, obs, jax.random.PRNGKey(5))
+        return lowered[pol].as_text()
+
+    def loops(text):
+        return text.count("stablehlo.while")
+
+    # the noise draw's own loop (threefry's rounds) is all that is left when everything unrolls
+    rng_loops = loops(jax.jit(lambda r: jax.random.normal(r, (2, 4, 4))).lower(jax.random.PRNGKey(5)).as_text())
+    assert loops(hlo(pr)) == rng_loops
+    assert loops(hlo(ph)) == rng_loops + 2  # the ViT's and the decoder's scans
+    assert loops(hlo(ps)) == rng_loops + 4  # + the DiT's scan and the Euler loop
+    ref = lowered[ps].compile(FAST_CPU_COMPILE)(params, obs, jax.random.PRNGKey(5))
+    out = lowered[pr].compile(FAST_CPU_COMPILE)(params, obs, jax.random.PRNGKey(5))
+    np.testing.assert_allclose(np.asarray(out["actions"]), np.asarray(ref["actions"]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(out["attention"]), np.asarray(ref["attention"]), atol=1e-6)
+    with pytest.raises(Exception, match="model.dit.scan_unroll must be an integer >= 1"):
+        load_config("tiny", ["model.dit.scan_unroll=0"])
