@@ -106,8 +106,23 @@ def test_refuses_missing_dataset(tmp_path, capsys):
 # ----------------------------------------------------------------------------- SIGTERM / SIGINT
 
 
+def _foreground_sigint():
+    """SIGINT as a foreground process has it. A job started in the background by a
+    non-interactive shell inherits SIGINT ignored, which GracefulStop rightly leaves alone;
+    the tests below want the usual case whatever shell started pytest."""
+    return signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def test_graceful_stop_first_signal_requests_a_stop_and_restores_on_exit(capfd):
     mod = _train_module()
+    inherited = _foreground_sigint()
+    try:
+        _first_signal_requests_a_stop_and_restores_on_exit(mod, capfd)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+
+
+def _first_signal_requests_a_stop_and_restores_on_exit(mod, capfd):
     before = {s: signal.getsignal(s) for s in mod.GracefulStop.SIGNALS}
     for sig in (signal.SIGTERM, signal.SIGINT):
         with mod.GracefulStop() as stop:
@@ -136,6 +151,7 @@ def test_graceful_stop_first_signal_requests_a_stop_and_restores_on_exit(capfd):
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_graceful_stop_second_signal_kills_at_once(sig):
     code = (f"import signal, sys; sys.path.insert(0, {str(REPO_ROOT)!r}); import train\n"
+            "signal.signal(signal.SIGINT, signal.default_int_handler)  # as in the foreground\n"
             "stop = train.GracefulStop().__enter__()\n"
             f"signal.raise_signal({int(sig)}); assert stop(); print('stop requested', flush=True)\n"
             f"signal.raise_signal({int(sig)}); print('still alive')\n")
