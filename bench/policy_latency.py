@@ -86,6 +86,9 @@ def main(argv=None):
     ap.add_argument("--dtype", default="bfloat16", help="compute dtype (model.dtype)")
     ap.add_argument("--param-dtype", default="bfloat16", help="comma list of float32, bfloat16")
     ap.add_argument("--breakdown", action="store_true", help="also time the encoder alone")
+    ap.add_argument("--sampler", default="hoisted",
+                    help="comma list: hoisted (the DiT conditioned once for all steps, the default) and/or "
+                         "stepwise (the whole velocity at every step, as before the twelfth session)")
     ap.add_argument("--profile-calls", type=int, default=0,
                     help="after timing each row, trace this many calls and summarise them; 0: no profile")
     ap.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one, removed)")
@@ -99,7 +102,10 @@ def main(argv=None):
            "versions": versions(), "config": cfg.name, "command": " ".join(sys.argv), "rows": [], "notes": []}
     print(f"policy_latency: {dev.device_kind} ({dev.platform}); {json.dumps(rep['versions'])}; config {cfg.name}; "
           f"decoder tokens {decoder_tokens(cfg)}, vision tokens {vision_tokens(cfg)}; compute {a.dtype}", flush=True)
-    sample = jax.jit(pol.sample_actions, static_argnames=("num_steps",))
+    sample = jax.jit(pol.sample_actions, static_argnames=("num_steps", "hoist_conditioning"))
+    samplers = [x for x in a.sampler.split(",") if x]
+    if not samplers or set(samplers) - {"hoisted", "stepwise"}:
+        ap.error(f"--sampler takes hoisted and/or stepwise, got {a.sampler!r}")
     encode = jax.jit(lambda p, o: pol.model.apply({"params": p}, o, method=MotionWeave.encode))
     flops = inference_flops_per_sample(cfg, a.num_steps)
     batches = [int(b) for b in a.batch.split(",") if b]
@@ -109,18 +115,20 @@ def main(argv=None):
         params = jax.jit(lambda r, pd=pd: cast_tree(pol.init(r), pd))(jax.random.PRNGKey(0))
         jax.block_until_ready(params)
         print(f"init on device ({pd} params): {time.perf_counter() - t0:.1f}s", flush=True)
-        for B in batches:
+        encode_ms = {}
+        for B, sampler in [(b, smp) for b in batches for smp in samplers]:
             obs = {k: jnp.asarray(v) for k, v in pol.fake_obs(B).items() if k in OBS_KEYS}
             rng = jax.random.PRNGKey(1)
             t0 = time.perf_counter()
-            compiled = sample.lower(params, obs, rng, num_steps=a.num_steps).compile()
+            compiled = sample.lower(params, obs, rng, num_steps=a.num_steps,
+                                    hoist_conditioning=sampler == "hoisted").compile()
             t_compile = time.perf_counter() - t0
             ts, out = time_calls(compiled, (params, obs, rng), a.iters, a.warmup)
             assert out.shape == (B, cfg.model.action_horizon, cfg.model.action_dim)
             assert bool(jnp.isfinite(out).all())
             med = statistics.median(ts)
             mem = (dev.memory_stats() or {}) if dev.platform != "cpu" else {}
-            row = {"part": "latency", "impl": "jax", "variant": "jit", "batch": B,
+            row = {"part": "latency", "impl": "jax", "variant": f"jit, {sampler}", "batch": B,
                    "seq_len": decoder_tokens(cfg), "vision_tokens": vision_tokens(cfg),
                    "dtype": f"{a.dtype} compute, {pd} params", "median_ms": 1e3 * med,
                    "p90_ms": 1e3 * _pct(ts, 0.9), "min_ms": 1e3 * min(ts), "iters": a.iters,
@@ -129,13 +137,15 @@ def main(argv=None):
                    "peak_mem_gib": mem.get("peak_bytes_in_use", 0) / 2 ** 30 if mem else None,
                    "program_gib": _program_gib(compiled)}
             if a.breakdown:
-                enc = encode.lower(params, obs).compile()
-                ets, _ = time_calls(enc, (params, obs), a.iters, a.warmup)
-                row["encode_ms"] = 1e3 * statistics.median(ets)
+                if B not in encode_ms:  # one encoder program per batch, whatever the sampler
+                    enc = encode.lower(params, obs).compile()
+                    encode_ms[B] = 1e3 * statistics.median(time_calls(enc, (params, obs), a.iters, a.warmup)[0])
+                row["encode_ms"] = encode_ms[B]
                 row["dit_step_ms"] = (row["median_ms"] - row["encode_ms"]) / a.num_steps
             if a.profile_calls > 0:
                 prof = profile_calls(compiled, (params, obs, rng), a.profile_calls,
-                                     a.profile_dir and f"{a.profile_dir}/{pd}_b{B}", f"{pd} params, batch {B}")
+                                     a.profile_dir and f"{a.profile_dir}/{pd}_b{B}_{sampler}",
+                                     f"{pd} params, batch {B}, {sampler}")
                 row["profile"] = {k: v for k, v in prof.items() if k != "top_kernels"}
             rep["rows"].append(row)
             print("row:", json.dumps(row), flush=True)

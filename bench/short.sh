@@ -21,7 +21,9 @@
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
-#      profile per batch (device idle share = launch cost; time by component)
+#      profile per row (device idle share = launch cost; time by component); both samplers:
+#      the DiT conditioned once for all ten steps (hoisted, the default since the twelfth
+#      session) and the whole velocity at every step (stepwise, the form measured before)
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
 #      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
 #      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
@@ -80,8 +82,8 @@ parts() {
     --json "$S/latency_unrolled.json" model.vision.attention_impl=cudnn model.euler_unroll=true model.dit.scan_unroll=12
   want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
     --batch "$B" --steps 10 --profile-steps 2 --timeout 145
-  want latency && part latency_cudnn 160 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
-    --param-dtype bfloat16 --breakdown --profile-calls 3 --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn
+  want latency && part latency_cudnn 240 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
+    --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn
 }
 parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done

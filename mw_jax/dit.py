@@ -5,7 +5,11 @@
 
 Each of the H noisy actions is one token: Linear(action_dim -> W) + a learned position.
 The conditioning vector c = TimestepMLP(sinusoid(tau)) + Linear(P) drives every block
-through adaLN-Zero (shift/scale/gate, zero-initialised, as in DiT). The context tokens
+through adaLN-Zero (shift/scale/gate, zero-initialised, as in DiT). Everything that depends
+on (tau, P) alone is :meth:`ActionDiT.condition`: c, then every block's and the final
+layer's modulation, from one (W, depth, 6W) kernel. :meth:`ActionDiT.denoise` is the
+rest. A sampler knows all its tau in advance, so it conditions once for all its steps
+(``mw_jax.policy``) and each step only denoises. The context tokens
 (A' from HRC, plus M when AIMG runs without HRC) enter as set by ``cfg.condition``:
   "prefix" (default) - projected to W, given a learned position, and prepended to the
                         action tokens; full (bidirectional) self-attention; only the
@@ -30,10 +34,10 @@ from mw_jax.vision import remat_block
 
 
 def timestep_sinusoid(tau, dim: int = 256, scale: float = 1000.0):
-    """tau (B,) in [0, 1] -> (B, dim) sinusoidal features of ``scale * tau``."""
+    """tau (..., B) in [0, 1] -> (..., B, dim) sinusoidal features of ``scale * tau``."""
     half = dim // 2
     freqs = jnp.exp(-math.log(10_000.0) * jnp.arange(half, dtype=jnp.float32) / half)
-    args = scale * tau.astype(jnp.float32)[:, None] * freqs[None]
+    args = scale * tau.astype(jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
 
 
@@ -41,7 +45,26 @@ def modulate(x, shift, scale):
     return x * (1.0 + scale[:, None]) + shift[:, None]
 
 
+class StackedDense(nn.Module):
+    """``num`` independent zero-initialised Linear(W -> features) on one input, in one product:
+    x (..., B, W) float32 -> (..., num, B, features) float32. kernel (W, num, features), the
+    contracted axis first so that the product is one plain GEMM; bias (num, features)."""
+
+    num: int
+    features: int
+
+    @nn.compact
+    def __call__(self, x):
+        kernel = self.param("kernel", nn.initializers.zeros, (x.shape[-1], self.num, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.num, self.features))
+        y = jnp.einsum("...bw,wlf->...lbf", x.astype(jnp.float32), kernel.astype(jnp.float32))
+        return y + bias.astype(jnp.float32)[:, None]
+
+
 class DiTBlock(nn.Module):
+    """(x (B, N, W) float32, mods (B, 6W) float32: this block's adaLN-Zero shift/scale/gate
+    pairs, ctx (B, N_c, W) or None) -> x (B, N, W) float32."""
+
     width: int
     num_heads: int
     mlp_ratio: int
@@ -49,10 +72,8 @@ class DiTBlock(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x, c, ctx=None):
+    def __call__(self, x, mods, ctx=None):
         W = self.width
-        mods = nn.Dense(6 * W, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
-                        name="adaln")(nn.silu(c))
         shift1, scale1, gate1, shift2, scale2, gate2 = jnp.split(mods, 6, axis=-1)
         ln = lambda name: nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,  # noqa: E731
                                        dtype=jnp.float32, name=name)
@@ -70,6 +91,13 @@ class DiTBlock(nn.Module):
 
 
 class ActionDiT(nn.Module):
+    """Methods (shapes in the module docstring):
+
+      condition(tau (*S, B), P (B, d_p)) -> {"blocks": (*S, depth, B, 6W), "final": (*S, B, 2W)}
+      denoise(x_tau (B, H, A), cond (one step's: no S axis), context (B, N_c, W_c)) -> (B, H, A)
+      __call__(x_tau, tau (B,), context, P) = denoise(x_tau, condition(tau, P), context)
+    """
+
     cfg: DiTConfig
     action_dim: int
     horizon: int
@@ -77,19 +105,29 @@ class ActionDiT(nn.Module):
     remat: str = "none"
     scan: bool = False  # blocks under nn.scan (mw_jax.scan): params at blocks/... with a layer axis
 
+    def setup(self):
+        W = self.cfg.width
+        self.time_fc1 = nn.Dense(W, dtype=jnp.float32)
+        self.time_fc2 = nn.Dense(W, dtype=jnp.float32)
+        self.proprio_in = nn.Dense(W, dtype=jnp.float32)
+        self.block_adaln = StackedDense(self.cfg.depth, 6 * W)
+        self.final_adaln = nn.Dense(2 * W, dtype=jnp.float32, kernel_init=nn.initializers.zeros)
+
+    def condition(self, tau, P):
+        """The (tau, P)-only part: c = TimestepMLP(sinusoid(tau)) + Linear(P), then the blocks'
+        and the final layer's adaLN modulations Linear(silu(c)). float32."""
+        t = self.time_fc2(nn.silu(self.time_fc1(timestep_sinusoid(tau))))
+        s = nn.silu(t + self.proprio_in(P.astype(jnp.float32)))
+        return {"blocks": self.block_adaln(s), "final": self.final_adaln(s)}
+
     @nn.compact
-    def __call__(self, x_tau, tau, context, P):
+    def denoise(self, x_tau, cond, context):
         c_ = self.cfg
         W = c_.width
         B, H, _ = x_tau.shape
         x = nn.Dense(W, dtype=self.dtype, name="action_in")(x_tau.astype(self.dtype)).astype(jnp.float32)
         x = x + self.param("action_pos", nn.initializers.normal(0.02), (self.horizon, W))[None, :H]
         ctx = nn.Dense(W, dtype=self.dtype, name="context_in")(context).astype(jnp.float32)
-
-        t = timestep_sinusoid(tau)
-        t = nn.Dense(W, dtype=jnp.float32, name="time_fc1")(t)
-        t = nn.Dense(W, dtype=jnp.float32, name="time_fc2")(nn.silu(t))
-        c = t + nn.Dense(W, dtype=jnp.float32, name="proprio_in")(P.astype(jnp.float32))
 
         n_ctx = ctx.shape[1]
         if c_.condition == "prefix":
@@ -100,23 +138,25 @@ class ActionDiT(nn.Module):
 
         cross_ctx = ctx.astype(self.dtype) if c_.condition == "cross" else None
         block_args = (W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype)
+        mods = cond["blocks"]  # (depth, B, 6W)
         if self.scan:
             from mw_jax.scan import scanned_blocks
 
-            blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, 2, c_.scan_unroll)(*block_args, name="blocks")
-            x, _ = blocks(x, c, cross_ctx)
+            blocks = scanned_blocks(DiTBlock, self.remat, c_.depth, (0, nn.broadcast),
+                                    c_.scan_unroll)(*block_args, name="blocks")
+            x, _ = blocks(x, mods, cross_ctx)
         else:
             block = remat_block(DiTBlock, self.remat)
             for i in range(c_.depth):
-                x = block(*block_args, name=f"block_{i}")(x, c, cross_ctx)
+                x = block(*block_args, name=f"block_{i}")(x, mods[i], cross_ctx)
                 x = constrain(x, ("batch", "seq", "embed"))
 
         x = x[:, -H:]
-        shift, scale = jnp.split(
-            nn.Dense(2 * W, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
-                     name="final_adaln")(nn.silu(c)), 2, axis=-1)
+        shift, scale = jnp.split(cond["final"], 2, axis=-1)
         x = modulate(nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,
                                   dtype=jnp.float32, name="final_norm")(x), shift, scale)
-        out = nn.Dense(self.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
-                       name="action_out")(x)
-        return out
+        return nn.Dense(self.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
+                        name="action_out")(x)
+
+    def __call__(self, x_tau, tau, context, P):
+        return self.denoise(x_tau, self.condition(tau, P), context)

@@ -42,17 +42,30 @@ def flow_matching_loss(velocity: Callable, actions, rng, num_train_timesteps: in
     return jnp.mean(jnp.square(v.astype(jnp.float32) - u))
 
 
-def euler_sample(velocity: Callable, noise, num_steps: int = 10, unroll: bool = False):
+def euler_taus(num_steps: int):
+    """(num_steps,) float32: the tau of each Euler step, tau_k = 1 - k / num_steps."""
+    return 1.0 - jnp.arange(num_steps, dtype=jnp.int32) * (1.0 / num_steps)
+
+
+def euler_sample(velocity: Callable, noise, num_steps: int = 10, unroll: bool = False, per_step=None):
     """Integrate from tau = 1 (``noise``, (B,H,A)) to tau = 0 with Euler steps.
 
-    x <- x - dt * velocity(x, tau),  tau_k = 1 - k / num_steps. ``unroll``: no loop in the
-    program (``num_steps`` copies of the body), the same values.
+    x <- x - dt * velocity(x, tau),  tau_k = 1 - k / num_steps (:func:`euler_taus`).
+    ``per_step``: a pytree whose leaves have a leading axis of ``num_steps`` (e.g. the DiT's
+    conditioning, computed for every tau at once); step k then calls
+    ``velocity(x, tau, per_step[k])``. ``unroll``: no loop in the program (``num_steps``
+    copies of the body), the same values.
     """
     dt = 1.0 / num_steps
     batch = noise.shape[0]
+    taus = euler_taus(num_steps)
 
     def body(k, x):
-        tau = jnp.full((batch,), 1.0 - k * dt, jnp.float32)
-        return x - dt * velocity(x, tau).astype(jnp.float32)
+        tau = jnp.full((batch,), taus[k], jnp.float32)
+        if per_step is None:
+            v = velocity(x, tau)
+        else:
+            v = velocity(x, tau, jax.tree_util.tree_map(lambda a: a[k], per_step))
+        return x - dt * v.astype(jnp.float32)
 
     return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32), unroll=True if unroll else None)

@@ -37,7 +37,7 @@ import numpy as np
 from mw_jax.aimg import AIMG
 from mw_jax.config import Config, ModelConfig
 from mw_jax.dit import ActionDiT
-from mw_jax.flow import euler_sample, flow_matching_loss
+from mw_jax.flow import euler_sample, euler_taus, flow_matching_loss
 from mw_jax.hrc import HRC
 from mw_jax.losses import motion_kl_loss
 from mw_jax.proprio import ProprioEncoder
@@ -90,6 +90,14 @@ class MotionWeave(nn.Module):
     def velocity(self, x_tau, tau, context, P):
         """x_tau (B,H,A), tau (B,) -> predicted velocity (B,H,A) float32."""
         return self.dit(x_tau, tau, context, P)
+
+    def dit_condition(self, tau, P):
+        """tau (*S, B), P (B, d_p) -> the DiT's conditioning for every tau (ActionDiT.condition)."""
+        return self.dit.condition(tau, P)
+
+    def dit_denoise(self, x_tau, cond, context):
+        """x_tau (B,H,A), one step's conditioning, context -> velocity (B,H,A) float32."""
+        return self.dit.denoise(x_tau, cond, context)
 
     def __call__(self, obs, x_tau, tau):
         context, P, logits = self.encode(obs)
@@ -163,22 +171,37 @@ class MotionWeavePolicy:
         loss = act_loss + self.cfg.loss.motion_weight * motion_loss
         return loss, {"loss": loss, "act_loss": act_loss, "motion_loss": motion_loss}
 
-    def infer(self, params, obs, rng, num_steps: int = 10):
-        """obs -> {"actions" (B,H,A) float32, "attention" alpha (B,H_q,N_v) or None}."""
+    def infer(self, params, obs, rng, num_steps: int = 10, hoist_conditioning: bool = True):
+        """obs -> {"actions" (B,H,A) float32, "attention" alpha (B,H_q,N_v) or None}.
+
+        ``hoist_conditioning=False`` runs the DiT's whole velocity (timestep MLP and adaLN
+        products included) at every step, as training does; the values are the same
+        (tests/test_policy.py), the hoisted form launches fewer kernels per step."""
         m = self.cfg.model
         model = self.model
         obs = {k: obs[k] for k in OBS_KEYS}
         context, P, logits = model.apply({"params": params}, obs, method=MotionWeave.encode)
         batch = obs["proprio"].shape[0]
         noise = jax.random.normal(rng, (batch, m.action_horizon, m.action_dim), jnp.float32)
+        # every step's tau is known now: condition the DiT for all of them in one pass, so a
+        # step runs only the denoiser (not the timestep MLP and the blocks' adaLN products)
+        if hoist_conditioning:
+            taus = jnp.broadcast_to(euler_taus(num_steps)[:, None], (num_steps, batch))
+            cond = model.apply({"params": params}, taus, P, method=MotionWeave.dit_condition)
 
-        def velocity(x, tau):
-            return model.apply({"params": params}, x, tau, context, P, method=MotionWeave.velocity)
+            def velocity(x, tau, cond_k):
+                del tau  # in cond_k
+                return model.apply({"params": params}, x, cond_k, context, method=MotionWeave.dit_denoise)
+        else:
+            cond = None
 
-        actions = euler_sample(velocity, noise, num_steps, unroll=m.euler_unroll)
+            def velocity(x, tau):
+                return model.apply({"params": params}, x, tau, context, P, method=MotionWeave.velocity)
+
+        actions = euler_sample(velocity, noise, num_steps, unroll=m.euler_unroll, per_step=cond)
         attention = None if logits is None else jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
         return {"actions": actions, "attention": attention}
 
-    def sample_actions(self, params, obs, rng, num_steps: int = 10):
+    def sample_actions(self, params, obs, rng, num_steps: int = 10, hoist_conditioning: bool = True):
         """obs -> action chunk (B, H, action_dim): VLM once, AIMG, HRC, ``num_steps`` Euler DiT steps."""
-        return self.infer(params, obs, rng, num_steps)["actions"]
+        return self.infer(params, obs, rng, num_steps, hoist_conditioning)["actions"]

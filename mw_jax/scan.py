@@ -28,13 +28,14 @@ from mw_jax.vision import remat_block
 STACKS = {"layers": "layers_", "blocks": "block_"}
 
 
-def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int, unroll: int = 1):
+def scanned_blocks(block_cls, remat: str, length: int, in_axes, unroll: int = 1):
     """``nn.scan`` over ``length`` stacked copies of ``block_cls``.
 
     ``block_cls.__call__(x, *rest) -> x`` becomes ``module(x, *rest) -> (x, None)``: ``x``
     (B, L, D) is the carry (constrained to ``("batch", "seq", "embed")`` after each block,
-    as the unrolled loops do), the ``num_broadcast`` other arguments are the same for every
-    layer. Parameters get a leading axis of size ``length``; each layer draws its own init
+    as the unrolled loops do). ``in_axes`` places the other arguments: an int n means n
+    arguments that are the same for every layer (``nn.broadcast``); a tuple gives each one's
+    axis (``nn.broadcast``, or 0 for a per-layer input stacked along its first axis). Parameters get a leading axis of size ``length``; each layer draws its own init
     RNG. ``remat`` wraps the block body ("none" | "full" | "dots" | "dots_attn";
     mw_jax.vision.remat_block). ``unroll`` is the scan's unroll factor (``lax.scan``): the
     parameter layout is the same for every value; ``unroll >= length`` leaves no loop in the
@@ -51,7 +52,8 @@ def scanned_blocks(block_cls, remat: str, length: int, num_broadcast: int, unrol
 
     Step.__name__ = Step.__qualname__ = f"Scanned{block_cls.__name__}"
     return nn.scan(remat_block(Step, remat, prevent_cse=False), variable_axes={"params": 0}, split_rngs={"params": True},
-                   in_axes=(nn.broadcast,) * num_broadcast, length=length, unroll=min(int(unroll), length))
+                   in_axes=(nn.broadcast,) * in_axes if isinstance(in_axes, int) else tuple(in_axes),
+                   length=length, unroll=min(int(unroll), length))
 
 
 def _layer_index(key: str, prefix: str) -> int | None:

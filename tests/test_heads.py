@@ -170,3 +170,26 @@ def test_dit_shapes_and_zero_init(condition):
     np.testing.assert_array_equal(v, 0.0)  # adaLN-Zero + zero output layer
     v = dit.apply({"params": _perturb(params)}, x, tau, ctx, P)
     assert np.abs(np.asarray(v)).max() > 1e-3
+
+
+def test_dit_conditions_every_step_at_once_as_it_would_step_by_step():
+    """ActionDiT.condition on (S, B) taus gives, at each step, what (tau_k, P) alone gives, and
+    denoise with that step's conditioning is the velocity __call__ computes (the sampler's
+    hoisting, mw_jax.policy.infer, relies on both)."""
+    cfg = DiTConfig(depth=3, width=16, num_heads=2, mlp_ratio=2)
+    dit = ActionDiT(cfg, action_dim=4, horizon=4)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 4))
+    ctx = jax.random.normal(jax.random.PRNGKey(2), (2, 8, 24))
+    P = jax.random.normal(jax.random.PRNGKey(3), (2, 10))
+    taus = jnp.array([[1.0, 1.0], [0.7, 0.7], [0.2, 0.4]])  # (S=3, B=2)
+    params = _perturb(jax.jit(dit.init)(jax.random.PRNGKey(0), x, taus[0], ctx, P)["params"])
+    apply = jax.jit(lambda *a, method: dit.apply({"params": params}, *a, method=method), static_argnames="method")
+    cond = apply(taus, P, method=ActionDiT.condition)
+    assert cond["blocks"].shape == (3, 3, 2, 6 * 16) and cond["final"].shape == (3, 2, 2 * 16)
+    for k in range(3):
+        one = apply(taus[k], P, method=ActionDiT.condition)
+        for name in ("blocks", "final"):
+            np.testing.assert_allclose(cond[name][k], one[name], rtol=1e-6, atol=1e-6)
+        v = apply(x, jax.tree_util.tree_map(lambda a: a[k], cond), ctx, method=ActionDiT.denoise)
+        np.testing.assert_allclose(v, apply(x, taus[k], ctx, P, method=ActionDiT.__call__), rtol=1e-6, atol=1e-6)
+    assert np.abs(np.asarray(cond["blocks"][0] - cond["blocks"][2])).max() > 1e-3  # tau matters

@@ -143,3 +143,27 @@ def test_sampling_is_deterministic_given_rng_and_uses_num_steps():
     a1, a2 = f(params, obs, jax.random.PRNGKey(5), 10), f(params, obs, jax.random.PRNGKey(5), 10)
     np.testing.assert_array_equal(a1, a2)
     assert np.abs(np.asarray(f(params, obs, jax.random.PRNGKey(5), 2) - a1)).max() > 1e-6
+
+
+def test_sampler_with_the_conditioning_hoisted_equals_stepping_the_velocity():
+    """infer conditions the DiT once for all ten taus; the chunk is what ten calls of the
+    training-time velocity (MotionWeave.velocity) give."""
+    pol = _policy()
+    params = _perturbed(jax.jit(pol.init)(jax.random.PRNGKey(0)))
+    obs = _obs(pol.fake_batch(2))
+    m = pol.cfg.model
+
+    def stepped(params, obs, rng):
+        context, P, _ = pol.model.apply({"params": params}, obs, method=MotionWeave.encode)
+        x = jax.random.normal(rng, (2, m.action_horizon, m.action_dim), jnp.float32)
+        for k in range(10):
+            tau = jnp.full((2,), 1.0 - k * 0.1, jnp.float32)
+            x = x - 0.1 * pol.model.apply({"params": params}, x, tau, context, P, method=MotionWeave.velocity)
+        return x
+
+    ref = jax.jit(stepped)(params, obs, jax.random.PRNGKey(5))
+    out = jax.jit(pol.sample_actions)(params, obs, jax.random.PRNGKey(5))
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+    stepwise = jax.jit(pol.sample_actions, static_argnums=(3, 4))(params, obs, jax.random.PRNGKey(5), 10, False)
+    np.testing.assert_allclose(stepwise, ref, rtol=1e-5, atol=1e-5)
+    assert np.abs(np.asarray(ref)).max() > 1e-2

@@ -146,7 +146,7 @@ def test_cast_params_mask_of_the_tiny_policy():
             "vlm/decoder/layers/input_layernorm/scale", "vlm/decoder/norm/scale", "vlm/action_queries",
             "dit/blocks/attn/query/kernel", "dit/blocks/fc1/kernel", "hrc/mha/out/kernel", "aimg/proj_v/linear/kernel"]
     f32 = ["vlm/vision/layers/layernorm_before/scale", "vlm/vision/layers/layernorm_after/bias",
-           "vlm/projector/layer_norm/scale", "proprio/fc1/kernel", "dit/blocks/adaln/kernel", "dit/time_fc1/kernel",
+           "vlm/projector/layer_norm/scale", "proprio/fc1/kernel", "dit/block_adaln/kernel", "dit/time_fc1/kernel",
            "dit/action_out/kernel", "dit/action_pos", "hrc/proj_g/kernel", "aimg/horizon_embed"]
     assert {k: by_name[k] for k in cast + f32} == {**{k: True for k in cast}, **{k: False for k in f32}}
 
