@@ -37,6 +37,7 @@
 # still returns what had finished.
 #
 #   OUT=dir bash bench/short.sh          # SHORT_PARTS="masks cudnn pallas graphs unscanned step latency" picks parts
+# and their order (first named, first run; "options" = options_step options_cast options_tests)
 # CPU smoke test: SHORT_CONFIG=configs/tiny.py SHORT_BATCH=2 SHORT_LAT_BATCH=1,2 \
 #   SHORT_MASKS_ARGS="--rays 16 --batch 8 --frames 8 --workers 1" bash bench/short.sh
 # (on a CPU the cudnn parts refuse the float32 tiny config by name, as they should)
@@ -50,40 +51,57 @@ OUT=${OUT:-$S}
 PARTS=${SHORT_PARTS:-masks cudnn pallas graphs unscanned step latency}
 CONFIG=${SHORT_CONFIG:-configs/full.py}
 B=${SHORT_BATCH:-16}
-want() { [[ " $PARTS " == *" $1 "* ]]; }
 part() {  # part NAME TIMEOUT CMD...: run, log to $S/NAME.log, record rc and seconds
   local name=$1 t=$2; shift 2
   local t0=$(date +%s)
   timeout -k 10 "$t" "$@" > "$S/$name.log" 2>&1
   echo "$name rc=$? $(( $(date +%s) - t0 ))s" >> "$S/machine.txt"
 }
+run_part() {  # one part by name (the parts are run in the order SHORT_PARTS gives them)
+  case $1 in
+    options_step)
+      part train_step_options 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
+        --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn ;;
+    options_cast)
+      part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
+        --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels ;;
+    options_tests)
+      part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py ;;
+    masks)
+      part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-} ;;
+    cudnn)
+      part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn ;;
+    pallas)
+      part train_step_pallas 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=pallas ;;
+    graphs)
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
+        part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
+        --iters 30 --param-dtype bfloat16 --json "$S/latency_graphs.json" model.vision.attention_impl=cudnn ;;
+    unscanned)
+      part latency_unscanned "${SHORT_UNSCANNED_TIMEOUT:-300}" "$PY" bench/policy_latency.py --config "$CONFIG" \
+        --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --json "$S/latency_unscanned.json" \
+        model.vision.attention_impl=cudnn model.scan_layers=false ;;
+    unrolled)
+      part latency_unrolled "${SHORT_UNROLLED_TIMEOUT:-240}" "$PY" bench/policy_latency.py --config "$CONFIG" \
+        --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --breakdown --profile-calls 3 \
+        --json "$S/latency_unrolled.json" model.vision.attention_impl=cudnn model.euler_unroll=true model.dit.scan_unroll=12 ;;
+    step)
+      part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 ;;
+    latency)
+      part latency_cudnn 240 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
+        --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn ;;
+    options) run_part options_step; run_part options_cast; run_part options_tests ;;
+    *) echo "short.sh: unknown part $1" >> "$S/machine.txt" ;;
+  esac
+}
 parts() {
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader > "$S/machine.txt" 2>&1
   git rev-parse --short HEAD >> "$S/machine.txt" 2>/dev/null
   date -u +%FT%TZ >> "$S/machine.txt"
-  want options && part train_step_options 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
-    --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn
-  want options && part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
-    --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels
-  want options && part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py
-  want masks && part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-}
-  want cudnn && part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-    --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn
-  want pallas && part train_step_pallas 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-    --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=pallas
-  want graphs && XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-    part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
-    --iters 30 --param-dtype bfloat16 --json "$S/latency_graphs.json" model.vision.attention_impl=cudnn
-  want unscanned && part latency_unscanned "${SHORT_UNSCANNED_TIMEOUT:-300}" "$PY" bench/policy_latency.py --config "$CONFIG" \
-    --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --json "$S/latency_unscanned.json" \
-    model.vision.attention_impl=cudnn model.scan_layers=false
-  want unrolled && part latency_unrolled "${SHORT_UNROLLED_TIMEOUT:-240}" "$PY" bench/policy_latency.py --config "$CONFIG" \
-    --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --breakdown --profile-calls 3 \
-    --json "$S/latency_unrolled.json" model.vision.attention_impl=cudnn model.euler_unroll=true model.dit.scan_unroll=12
-  want step && part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-    --batch "$B" --steps 10 --profile-steps 2 --timeout 145
-  want latency && part latency_cudnn 240 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
-    --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn
+  for p in $PARTS; do run_part "$p"; done
 }
 parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done

@@ -68,7 +68,7 @@ def test_decoder_and_dit_blocks_name_their_attention_output():
     cos, sin = rope_cos_sin(jnp.arange(seq)[None].repeat(b, 0), d.head_dim, d.rope_theta, jnp.float32)
     cases = {
         "decoder": (Qwen2Block, (d, jnp.float32), (x, mask, cos, sin)),
-        "dit": (DiTBlock, (w.width, w.num_heads, w.mlp_ratio, False, jnp.float32), (_spec(b, 8, w.width), _spec(b, w.width))),
+        "dit": (DiTBlock, (w.width, w.num_heads, w.mlp_ratio, False, jnp.float32), (_spec(b, 8, w.width), _spec(b, 6 * w.width))),
     }
     for name, (cls, ctor, args) in cases.items():
         n = {}
