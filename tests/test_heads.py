@@ -164,11 +164,12 @@ def test_dit_shapes_and_zero_init(condition):
     cfg = DiTConfig(depth=2, width=16, num_heads=2, mlp_ratio=2, condition=condition)
     dit = ActionDiT(cfg, action_dim=4, horizon=4)
     x = jnp.ones((2, 4, 4)); tau = jnp.array([0.3, 0.9]); ctx = jnp.ones((2, 8, 24)); P = jnp.ones((2, 10))
-    params = dit.init(jax.random.PRNGKey(0), x, tau, ctx, P)["params"]
-    v = jax.jit(lambda p: dit.apply({"params": p}, x, tau, ctx, P))(params)
+    params = jax.jit(dit.init)(jax.random.PRNGKey(0), x, tau, ctx, P)["params"]
+    apply = jax.jit(lambda p: dit.apply({"params": p}, x, tau, ctx, P))
+    v = apply(params)
     assert v.shape == (2, 4, 4)
     np.testing.assert_array_equal(v, 0.0)  # adaLN-Zero + zero output layer
-    v = dit.apply({"params": _perturb(params)}, x, tau, ctx, P)
+    v = apply(_perturb(params))
     assert np.abs(np.asarray(v)).max() > 1e-3
 
 

@@ -62,7 +62,7 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     ts_u = training.make_train_step(pu, pu.cfg, shd.make_mesh(1, 1, jax.devices()[:1]), RULES, FAST_CPU_COMPILE)
     mesh = shd.make_mesh(2, 4)
     ts_s = training.make_train_step(ps, ps.cfg, mesh, RULES, FAST_CPU_COMPILE)
-    params_u = _host(pu.init(jax.random.PRNGKey(0)))
+    params_u = _host(jax.jit(pu.init)(jax.random.PRNGKey(0)))
     rng = jax.random.PRNGKey(1)
     state_u, met_u = ts_u.step(ts_u.init_from_params(params_u, rng), ts_u.shard(batch))
     state_s, met_s = ts_s.step(ts_s.init_from_params(scan.stack_layers(params_u), rng), ts_s.shard(batch))
@@ -88,7 +88,7 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
 
 def test_scanned_policy_samples_what_the_unrolled_one_samples():
     pu, ps = _pair()
-    params_u = _host(pu.init(jax.random.PRNGKey(0)))
+    params_u = _host(jax.jit(pu.init)(jax.random.PRNGKey(0)))
     obs = pu.fake_batch(2, seed=3)
     iu = jax.jit(pu.infer)(params_u, obs, jax.random.PRNGKey(5))
     is_ = jax.jit(ps.infer)(scan.stack_layers(params_u), obs, jax.random.PRNGKey(5))
