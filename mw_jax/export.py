@@ -45,6 +45,7 @@ import json
 import logging
 import os
 import pathlib
+import re
 import shutil
 import subprocess
 import sys
@@ -148,6 +149,9 @@ def check_params_match(cfg, shapes: dict[str, tuple], where: str = "params") -> 
             lines.extend(f"    {fmt(k)}" for k in keys[:limit])
             if len(keys) > limit:
                 lines.append(f"    ... and {len(keys) - limit} more")
+    if any(re.search(r"(^|/)dit/(block_\d+|blocks)/adaln/", k) for k in extra):
+        lines.append("  (per-block dit/.../adaln parameters come from mw_jax before the twelfth session, when the "
+                     "DiT's adaLN products moved into one dit/block_adaln; such a checkpoint has to be trained again)")
     raise ExportError("\n".join(lines))
 
 

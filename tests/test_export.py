@@ -177,6 +177,30 @@ def test_config_params_mismatch_lists_keys(tiny, tmp_path):
     assert "missing from the params" in msg and "m_to_context" in msg
 
 
+def test_pre_stacked_adaln_checkpoint_is_named_as_such():
+    """A checkpoint with the DiT's per-block adaLN layout (before dit/block_adaln) is refused
+    with the keys listed and the reason given."""
+    cfg = load_config("tiny")
+    shapes = export.expected_param_shapes(cfg)
+    kernel, bias = shapes.pop("dit/block_adaln/kernel"), shapes.pop("dit/block_adaln/bias")
+    width, depth, six_w = kernel[0]
+    for i in range(depth):
+        shapes[f"dit/block_{i}/adaln/kernel"] = ((width, six_w), kernel[1])
+        shapes[f"dit/block_{i}/adaln/bias"] = ((six_w,), bias[1])
+    with pytest.raises(ExportError) as e:
+        export.check_params_match(cfg, shapes, "old_run")
+    msg = str(e.value)
+    assert "dit/block_adaln/kernel" in msg and "dit/block_1/adaln/kernel" in msg
+    assert "moved into one dit/block_adaln" in msg
+    shapes.pop("dit/block_0/adaln/kernel")
+    shapes.pop("dit/block_0/adaln/bias")
+    shapes.pop("dit/block_1/adaln/kernel")
+    shapes.pop("dit/block_1/adaln/bias")
+    with pytest.raises(ExportError) as e:  # an ordinary mismatch gets no such note
+        export.check_params_match(cfg, shapes, "old_run")
+    assert "moved into" not in str(e.value)
+
+
 def test_unknown_task_and_bad_inputs(tiny):
     pol = load_policy(tiny.exp)
     with pytest.raises(ExportError, match="unknown task 'reach'"):
