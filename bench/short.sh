@@ -22,7 +22,7 @@
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
 #      profile per row (device idle share = launch cost; time by component); both samplers:
-#      the DiT conditioned once for all ten steps (hoisted, the default since the twelfth
+#      the DiT conditioned once for all ten steps (hoisted, the default since the eleventh
 #      session) and the whole velocity at every step (stepwise, the form measured before)
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
 #      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and

@@ -150,7 +150,7 @@ def check_params_match(cfg, shapes: dict[str, tuple], where: str = "params") -> 
             if len(keys) > limit:
                 lines.append(f"    ... and {len(keys) - limit} more")
     if any(re.search(r"(^|/)dit/(block_\d+|blocks)/adaln/", k) for k in extra):
-        lines.append("  (per-block dit/.../adaln parameters come from mw_jax before the twelfth session, when the "
+        lines.append("  (per-block dit/.../adaln parameters come from mw_jax before commit 4a1d1fc (2026-12-16), when the "
                      "DiT's adaLN products moved into one dit/block_adaln; such a checkpoint has to be trained again)")
     raise ExportError("\n".join(lines))
 
