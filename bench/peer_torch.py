@@ -1,7 +1,8 @@
 """PyTorch peer of the mw_jax policy: transformers' InternVL3-2B + a 1:1 port of our action head.
 
   python bench/peer_torch.py [--config full] [--mode train,latency] [--batch 16]
-                             [--latency-batch 1,25] [--steps 20] [--iters 30]
+                             [--latency-batch 1,25] [--latency-sampler stepwise,hoisted]
+                             [--steps 20] [--iters 30]
                              [--compile] [--no-eager] [--compile-budget 240]
                              [--compile-mode default] [--json PATH] [--tiny]
 
@@ -238,8 +239,9 @@ class DiTBlock(nn.Module):
         self.norm2 = F32LayerNorm(W, eps=1e-6, elementwise_affine=False)
         self.fc1, self.fc2 = nn.Linear(W, mlp_ratio * W), nn.Linear(mlp_ratio * W, W)
 
-    def forward(self, x, c, ctx=None):
-        shift1, scale1, gate1, shift2, scale2, gate2 = self.adaln(F.silu(c)).chunk(6, dim=-1)
+    def forward(self, x, mods, ctx=None):
+        """mods (B, 6W): this block's adaLN output, ``self.adaln(silu(c))`` (ActionDiT.condition)."""
+        shift1, scale1, gate1, shift2, scale2, gate2 = mods.chunk(6, dim=-1)
         h = modulate(self.norm1(x), shift1, scale1)
         x = x + gate1[:, None] * self.attn(h, h).float()
         if self.cross:
@@ -271,24 +273,30 @@ class ActionDiT(nn.Module):
         self.action_out = _zero(F32Linear(W, m.action_dim))
         self.checkpoint_blocks = False
 
-    def forward(self, x_tau, tau, context, P):
+    def condition(self, tau, P):
+        """The (tau, P)-only part, as mw_jax.dit.ActionDiT.condition: tau (N,), P (N, d_p) ->
+        (blocks' adaLN outputs (depth, N, 6W), final adaLN output (N, 2W)), float32."""
+        s = F.silu(self.time_fc2(F.silu(self.time_fc1(timestep_sinusoid(tau)))) + self.proprio_in(P))
+        return torch.stack([blk.adaln(s) for blk in self.blocks]), self.final_adaln(s)
+
+    def forward(self, x_tau, tau, context, P, cond=None):
+        """``cond``: this step's ``condition(tau, P)`` when the sampler computed it in advance."""
         B, H, _ = x_tau.shape
         x = self.action_in(x_tau).float() + self.action_pos[None, :H].float()
         ctx = self.context_in(context).float()
-        t = self.time_fc2(F.silu(self.time_fc1(timestep_sinusoid(tau))))
-        c = t + self.proprio_in(P)
+        mods, final = self.condition(tau, P) if cond is None else cond
         if self.cfg.condition == "prefix":
             x = torch.cat([ctx + self.context_pos.float()[None], x], dim=1)
         elif self.cfg.condition == "add":
             x = x + ctx.reshape(B, -1, H, ctx.shape[-1]).sum(dim=1)
         cross = ctx if self.cfg.condition == "cross" else None
-        for blk in self.blocks:
+        for i, blk in enumerate(self.blocks):
             if self.checkpoint_blocks and self.training and torch.is_grad_enabled():
-                x = checkpoint(blk, x, c, cross, use_reentrant=False)
+                x = checkpoint(blk, x, mods[i], cross, use_reentrant=False)
             else:
-                x = blk(x, c, cross)
+                x = blk(x, mods[i], cross)
         x = x[:, -H:]
-        shift, scale = self.final_adaln(F.silu(c)).chunk(2, dim=-1)
+        shift, scale = final.chunk(2, dim=-1)
         return self.action_out(modulate(self.final_norm(x), shift, scale))
 
 
@@ -449,16 +457,26 @@ class PeerPolicy(nn.Module):
                 motion = torch.mean(kl.sum(-1)) / (Hq * math.log(n_v))
         return act + self.cfg.loss.motion_weight * motion, act, motion
 
-    def sample_actions(self, obs, noise, num_steps=10, encode=None, velocity=None):
-        """Euler from tau = 1 to 0 (mw_jax.flow.euler_sample); ``encode``/``velocity`` may be compiled."""
+    def sample_actions(self, obs, noise, num_steps=10, encode=None, velocity=None, condition=None,
+                       hoist=False):
+        """Euler from tau = 1 to 0 (mw_jax.flow.euler_sample); ``encode``/``velocity``/``condition``
+        may be compiled. ``hoist``: condition the DiT once for all the steps' taus, as mw_jax's
+        sampler does, so each step only denoises (same values); default: the whole velocity at
+        every step, as the paper's stack would run it."""
         encode = self.encode if encode is None else encode  # not `or`: a compiled module has no truth value
         velocity = self.dit if velocity is None else velocity
         ctx, P, _ = encode(obs["image"], obs["tokens"], obs["token_mask"], obs["proprio"])
         x = noise.float()
-        dt = 1.0 / num_steps
+        B, dt = x.shape[0], 1.0 / num_steps
+        taus = [torch.full((B,), 1.0 - i * dt, device=x.device) for i in range(num_steps)]
+        if hoist:
+            condition = self.dit.condition if condition is None else condition
+            mods, final = condition(torch.cat(taus), P.repeat(num_steps, 1))
+            mods = mods.unflatten(1, (num_steps, B))  # (depth, S, B, 6W)
+            final = final.unflatten(0, (num_steps, B))
         for i in range(num_steps):
-            tau = torch.full((x.shape[0],), 1.0 - i * dt, device=x.device)
-            x = x - dt * velocity(x, tau, ctx, P).float()
+            cond = (mods[:, i], final[i]) if hoist else None
+            x = x - dt * velocity(x, taus[i], ctx, P, cond).float()
         return x
 
 
@@ -645,15 +663,18 @@ def bench_latency(cfg, device, args, report, compiled: bool):
     _sync(device)
     t_build = time.perf_counter() - t0
     amp = torch.bfloat16 if args.dtype == "bfloat16" else None
-    encode, velocity = model.encode, model.dit
-    variant = "eager"
+    encode, velocity, condition = model.encode, model.dit, model.dit.condition
+    base_variant = "eager"
     if compiled:
         encode = torch.compile(model.encode, mode=args.compile_mode, dynamic=False)
         velocity = torch.compile(model.dit, mode=args.compile_mode, dynamic=False)
-        variant = "torch.compile" + ("" if args.compile_mode == "default" else f"({args.compile_mode})")
+        condition = torch.compile(model.dit.condition, mode=args.compile_mode, dynamic=False)
+        base_variant = "torch.compile" + ("" if args.compile_mode == "default" else f"({args.compile_mode})")
     cudagraphs = compiled and "reduce-overhead" in args.compile_mode
     flops = inference_flops_per_sample(cfg, args.num_steps)
-    for B in args.latency_batch:
+    for B, sampler in [(b, smp) for b in args.latency_batch for smp in args.latency_sampler]:
+        hoist = sampler == "hoisted"
+        variant = base_variant + (", hoisted" if hoist else "")
         obs = to_device(fake_obs(cfg, B), device)
         gen = torch.Generator(device=device).manual_seed(0)
 
@@ -664,7 +685,7 @@ def bench_latency(cfg, device, args, report, compiled: bool):
             noise = torch.randn((B, m.action_horizon, m.action_dim), device=device, generator=gen)
             ac = torch.autocast(device.type, dtype=amp) if amp else contextlib.nullcontext()
             with ac:
-                return model.sample_actions(obs, noise, args.num_steps, encode, velocity).clone()
+                return model.sample_actions(obs, noise, args.num_steps, encode, velocity, condition, hoist).clone()
 
         def timed():
             if device.type == "cuda":
@@ -762,6 +783,13 @@ def format_table(rep) -> str:
     return "\n".join(lines)
 
 
+def _samplers(text: str) -> list[str]:
+    out = [x for x in text.split(",") if x]
+    if not out or set(out) - {"stepwise", "hoisted"}:
+        raise argparse.ArgumentTypeError(f"takes stepwise and/or hoisted, got {text!r}")
+    return out
+
+
 def _ints(s):
     return [int(x) for x in str(s).split(",") if x]
 
@@ -773,6 +801,9 @@ def main(argv=None):
     ap.add_argument("--mode", default="train,latency", help="comma list of train, latency")
     ap.add_argument("--batch", type=int, default=16, help="training batch (global, one device)")
     ap.add_argument("--latency-batch", type=_ints, default=[1, 25])
+    ap.add_argument("--latency-sampler", type=_samplers, default=["stepwise"],
+                    help="comma list: stepwise (the whole DiT velocity every step, the default) and/or "
+                         "hoisted (the DiT conditioned once for all steps, as mw_jax's sampler)")
     ap.add_argument("--steps", type=int, default=20, help="timed training steps")
     ap.add_argument("--iters", type=int, default=30, help="timed latency calls")
     ap.add_argument("--warmup", type=int, default=3)

@@ -20,6 +20,9 @@
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
 #   SUITE_MASKS_CAP=150     seconds for the masks part
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
+#   SUITE_JAX_SAMPLERS=hoisted        mw_jax sampler forms (policy_latency.py --sampler; stepwise,hoisted: both)
+#   SUITE_PEER_SAMPLERS=stepwise      peer sampler forms (peer_torch.py --latency-sampler; the paper's
+#                                     stack runs the whole velocity every step; hoisted = mw_jax's form)
 #   SUITE_PROFILE_STEPS=2   steps traced by jax.profiler after each mw_jax train-step measurement
 #                           (bench/xprof_summary.py prints where the device time goes); 0: none
 #   SUITE_SKIP=""           part names not to run, e.g. "peer_train peer_latency jax_latency" for a
@@ -125,10 +128,10 @@ run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer
   --steps "$STEPS" --json "$OUTDIR/peer_train.json"
 
 run_part jax_latency 150 "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
-  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --json "$OUTDIR/jax_latency.json"
+  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-hoisted}" --json "$OUTDIR/jax_latency.json"
 
 run_part peer_latency 75 "$(res masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency --latency-batch "$LAT_BATCH" \
-  --iters "$ITERS" --json "$OUTDIR/peer_latency.json"
+  --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise}" --json "$OUTDIR/peer_latency.json"
 
 if [ -f bench/masks.py ]; then
   # its defaults are its GPU-host command (--rays 64,224 --batch 256,32); EGL for the GL reference
@@ -158,7 +161,8 @@ if [ "$COMPILE" != 0 ]; then
   L=$(left)
   if [ "$COMPILE" = 1 ] || [ "$L" -ge 90 ]; then
     run_part peer_latency_compile $(( L - 15 )) 0 "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency \
-      --latency-batch "$LAT_BATCH" --iters "$ITERS" --compile --no-eager --compile-mode reduce-overhead \
+      --latency-batch "$LAT_BATCH" --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise}" \
+      --compile --no-eager --compile-mode reduce-overhead \
       --compile-budget $(( L - 60 > 20 ? L - 60 : 20 )) --json "$OUTDIR/peer_latency_compile.json"
   else
     printf 'peer_latency_compile\tskipped\t0\tonly %ss left (needs 90)\n' "$L" >> "$STATUS"
