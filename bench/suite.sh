@@ -20,6 +20,7 @@
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
 #   SUITE_MASKS_CAP=150     seconds for the masks part
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
+#   SUITE_LAT_ARGS=""                 config overrides for the mw_jax latency (e.g. model.vision.attention_impl=cudnn)
 #   SUITE_JAX_SAMPLERS=hoisted        mw_jax sampler forms (policy_latency.py --sampler; stepwise,hoisted: both)
 #   SUITE_PEER_SAMPLERS=stepwise      peer sampler forms (peer_torch.py --latency-sampler; the paper's
 #                                     stack runs the whole velocity every step; hoisted = mw_jax's form)
@@ -128,7 +129,8 @@ run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer
   --steps "$STEPS" --json "$OUTDIR/peer_train.json"
 
 run_part jax_latency 150 "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
-  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-hoisted}" --json "$OUTDIR/jax_latency.json"
+  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-hoisted}" --json "$OUTDIR/jax_latency.json" \
+  ${SUITE_LAT_ARGS:-}
 
 run_part peer_latency 75 "$(res masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency --latency-batch "$LAT_BATCH" \
   --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise}" --json "$OUTDIR/peer_latency.json"
