@@ -85,28 +85,53 @@ def prepare_workdir(workdir: pathlib.Path, resume: bool, overwrite: bool) -> Non
     shutil.rmtree(workdir)
 
 
+# model settings that change the program but not the parameters: a resume may change them
+PARAM_NEUTRAL_KEYS = ("model.scan_unroll", "model.dit.scan_unroll", "model.euler_unroll")
+
+
 def check_resume_config(workdir: pathlib.Path, cfg_dict: dict) -> None:
     path = workdir / "config.json"
     if not path.exists():
         return
     old = json.loads(path.read_text())
-    diffs = []
+    diffs, added = [], []
 
     def walk(a, b, pre):
         for k in sorted(set(a) | set(b)):
             va, vb = a.get(k), b.get(k)
             if isinstance(va, dict) and isinstance(vb, dict):
                 walk(va, vb, f"{pre}{k}.")
+            elif k not in a:  # a setting newer than the run: it gets its default
+                added.append(f"{pre}{k}={vb!r}")
             elif va != vb:
                 diffs.append(f"{pre}{k}: {va!r} -> {vb!r}")
 
     walk(old, cfg_dict, "")
-    structural = [d for d in diffs if d.startswith(("model.", "data.", "loss."))]
+    if added:
+        log.warning("the run's config.json predates these settings; resuming with them at: %s", "; ".join(added))
+    structural = [d for d in diffs if d.startswith(("model.", "data.", "loss."))
+                  and d.split(":")[0] not in PARAM_NEUTRAL_KEYS]
     if structural:
         raise UsageError("--resume with a different model/data/loss config than the run's "
                          f"config.json: {'; '.join(structural)}")
     if diffs:
         log.warning("resuming with changed settings: %s", "; ".join(diffs))
+
+
+def restore_mismatch(workdir: pathlib.Path, step: int, cfg, error: Exception) -> str:
+    """The message for a checkpoint that does not restore into the config's state: the
+    parameter keys and shapes that differ (mw_jax.export.check_params_match), else orbax's
+    own first line."""
+    from mw_jax import checkpoint
+    from mw_jax.export import ExportError, check_params_match, param_shapes
+
+    where = f"{checkpoint.checkpoint_dir(workdir)} step {step}"
+    try:
+        check_params_match(cfg, param_shapes(checkpoint.load_params(workdir, step)), where)
+    except ExportError as e:
+        return f"cannot resume: {e}"
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    return f"cannot resume from {where}: {first}"
 
 
 # ----------------------------------------------------------------------------- data
@@ -283,7 +308,10 @@ def main(argv=None) -> int:
                                    keep=cfg.train.keep_checkpoints)
     latest = ckpt.latest_step() if args.resume else None
     if latest is not None:
-        state, data_position = ckpt.restore(ts.abstract_state(), latest)
+        try:
+            state, data_position = ckpt.restore(ts.abstract_state(), latest)
+        except ValueError as e:  # orbax: the saved tree is not the config's
+            raise UsageError(restore_mismatch(workdir, latest, cfg, e)) from None
         log.info("resumed from %s at step %d (data position %d)", ckpt.directory, latest, data_position)
         training.truncate_metrics(workdir, latest)
     else:

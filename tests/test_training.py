@@ -244,3 +244,60 @@ def test_sigkill_between_saves_then_resume(tmp_path):
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
     if head.returncode == 0:
         assert ck.load_assets(full)["git_commit"] == head.stdout.strip()
+
+
+# ----------------------------------------------------------------------------- resume checks
+
+
+def test_resume_config_check_allows_newer_and_param_neutral_settings(tmp_path, caplog, capsys):
+    """A run's config.json from before a setting existed resumes (with a warning naming it);
+    the unroll knobs, which keep the parameters, may change; a model change is still refused."""
+    from mw_jax.config import to_dict
+
+    mod = _train_module()
+    new = to_dict(load_config("tiny"))
+    old = json.loads(json.dumps(new))
+    del old["model"]["euler_unroll"], old["model"]["dit"]["scan_unroll"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    with caplog.at_level("WARNING"):
+        mod.check_resume_config(tmp_path, new)
+    assert "predates these settings" in caplog.text and "model.euler_unroll=False" in caplog.text
+    unrolled = to_dict(load_config("tiny", ["model.scan_unroll=4", "model.euler_unroll=true"]))
+    mod.check_resume_config(tmp_path, unrolled)
+    with pytest.raises(SystemExit) as e:
+        mod.check_resume_config(tmp_path, to_dict(load_config("tiny", ["model.dit.width=48"])))
+    assert e.value.code == 2 and "model.dit.width: 32 -> 48" in capsys.readouterr().err
+
+
+def test_resume_from_a_checkpoint_of_other_parameters_names_the_keys(tmp_path):
+    """A checkpoint whose parameter tree is not the config's (here: the DiT's per-block adaLN
+    of before dit/block_adaln) is refused with the keys, not with orbax's tree dump."""
+    import types
+
+    from mw_jax.policy import MotionWeavePolicy
+
+    mod = _train_module()
+    cfg = load_config("tiny")
+    params = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype),
+                                    jax.eval_shape(MotionWeavePolicy(cfg).init, jax.random.PRNGKey(0)))
+    stacked = params["dit"].pop("block_adaln")
+    for i in range(cfg.model.dit.depth):
+        params["dit"][f"block_{i}"]["adaln"] = {"kernel": stacked["kernel"][:, i], "bias": stacked["bias"][i]}
+    saver = ck.Checkpointer(tmp_path, save_every=1, keep=1, async_save=False)
+    saver.save(5, types.SimpleNamespace(step=np.int32(5), params=params, opt_state={}, rng=np.zeros(2, np.uint32)),
+               data_position=5, assets={})
+    saver.close()
+    msg = mod.restore_mismatch(tmp_path, 5, cfg, ValueError("orbax: tree mismatch\n(dump)"))
+    assert msg.startswith("cannot resume: config 'tiny' does not match the parameters in") and "step 5" in msg
+    assert "dit/block_adaln/kernel" in msg and "dit/block_0/adaln/kernel" in msg and "moved into" in msg
+    # the parameters match, so the mismatch is elsewhere (the optimizer state): orbax's first line
+    cfg_ok = load_config("tiny")
+    params["dit"]["block_adaln"] = stacked
+    for i in range(cfg.model.dit.depth):
+        del params["dit"][f"block_{i}"]["adaln"]
+    saver = ck.Checkpointer(tmp_path / "b", save_every=1, keep=1, async_save=False)
+    saver.save(5, types.SimpleNamespace(step=np.int32(5), params=params, opt_state={}, rng=np.zeros(2, np.uint32)),
+               data_position=5, assets={})
+    saver.close()
+    assert mod.restore_mismatch(tmp_path / "b", 5, cfg_ok, ValueError("orbax: tree mismatch\n(dump)")) \
+        == f"cannot resume from {ck.checkpoint_dir(tmp_path / 'b')} step 5: orbax: tree mismatch"
