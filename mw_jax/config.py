@@ -169,7 +169,8 @@ class ModelConfig:
     # mw_jax.scan) instead of an unrolled loop
     scan_layers: bool = False
     # inference/latency knobs, no effect on the parameters: the unroll factor of the ViT's and
-    # decoder's nn.scan (>= num_layers: no loop), and the Euler sampling loop unrolled
+    # decoder's nn.scan (>= num_layers: no loop; nothing to unroll without scan_layers), and
+    # the Euler sampling loop unrolled
     scan_unroll: int = 1
     euler_unroll: bool = False
 

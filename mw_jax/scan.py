@@ -35,8 +35,9 @@ def scanned_blocks(block_cls, remat: str, length: int, in_axes, unroll: int = 1)
     (B, L, D) is the carry (constrained to ``("batch", "seq", "embed")`` after each block,
     as the unrolled loops do). ``in_axes`` places the other arguments: an int n means n
     arguments that are the same for every layer (``nn.broadcast``); a tuple gives each one's
-    axis (``nn.broadcast``, or 0 for a per-layer input stacked along its first axis). Parameters get a leading axis of size ``length``; each layer draws its own init
-    RNG. ``remat`` wraps the block body ("none" | "full" | "dots" | "dots_attn";
+    axis (``nn.broadcast``, or 0 for a per-layer input stacked along its first axis).
+    Parameters get a leading axis of size ``length``; each layer draws its own init RNG.
+    ``remat`` wraps the block body ("none" | "full" | "dots" | "dots_attn";
     mw_jax.vision.remat_block). ``unroll`` is the scan's unroll factor (``lax.scan``): the
     parameter layout is the same for every value; ``unroll >= length`` leaves no loop in the
     program (a latency knob: the loop is what stops XLA's default CUDA-graph capture).
