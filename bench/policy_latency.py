@@ -88,7 +88,8 @@ def main(argv=None):
     ap.add_argument("--breakdown", action="store_true", help="also time the encoder alone")
     ap.add_argument("--sampler", default="hoisted",
                     help="comma list: hoisted (the DiT conditioned once for all steps, the default) and/or "
-                         "stepwise (the whole velocity at every step, as before commit 4a1d1fc)")
+                         "stepwise (the whole velocity at every step; its blocks' adaLN is one stacked product a step, "
+                         "where before commit 4a1d1fc it was 12)")
     ap.add_argument("--profile-calls", type=int, default=0,
                     help="after timing each row, trace this many calls and summarise them; 0: no profile")
     ap.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one, removed)")

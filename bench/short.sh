@@ -23,7 +23,8 @@
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
 #      profile per row (device idle share = launch cost; time by component); both samplers:
 #      the DiT conditioned once for all ten steps (hoisted, the default since the eleventh
-#      session) and the whole velocity at every step (stepwise, the form measured before)
+#      session) and the whole velocity at every step (stepwise; its adaLN is one stacked product
+#      a step, where the program measured before ran 12)
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
 #      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
 #      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
