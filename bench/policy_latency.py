@@ -160,32 +160,14 @@ def main(argv=None):
 
 
 def profile_calls(compiled, args, n: int, trace_dir: str | None, label: str) -> dict:
-    """Trace ``n`` calls of ``compiled``; the summary of bench/xprof_summary.py (printed).
-
-    A profiler failure (e.g. no CUPTI) is reported in the summary, never raised: the timings
-    of the row stand without it."""
-    import shutil
-    import tempfile
-
+    """Trace ``n`` calls of ``compiled``; the summary of bench/xprof_summary.py (printed)."""
     from bench import xprof_summary
 
-    tmp = trace_dir is None
-    trace_dir = trace_dir or tempfile.mkdtemp(prefix="mw_latency_profile_")
-    try:
-        with jax.profiler.trace(trace_dir):
-            for _ in range(n):
-                out = compiled(*args)
-            jax.block_until_ready(out)
-        summary = xprof_summary.summarize(xprof_summary.newest_xspace(trace_dir), compiled.as_text(),
-                                          steps=n, top=25, train=False)
-    except Exception as e:  # noqa: BLE001 - the profile is extra; the timings must survive it
-        summary = {"error": f"{type(e).__name__}: {e}"}
+    summary = xprof_summary.trace_calls(lambda: compiled(*args), n, compiled.as_text(), trace_dir, train=False)
+    if "error" in summary:
         print(f"profile ({label}) failed: {summary['error']}", flush=True)
     else:
         print(f"profile ({label}), per call: " + xprof_summary.format_summary(summary), flush=True)
-    finally:
-        if tmp:
-            shutil.rmtree(trace_dir, ignore_errors=True)
     summary.pop("xspace", None)
     return summary
 

@@ -238,36 +238,23 @@ def run_child(args) -> dict:
 
 
 def profile_steps(args, compiled, state, batch) -> tuple[dict, object]:
-    """Trace ``--profile-steps`` steps; (the summary of bench/xprof_summary.py, the new state).
-
-    A temporary trace directory (no ``--profile-dir``) is removed once summarised.
-    """
-    import shutil
-    import tempfile
-
-    import jax
-
+    """Trace ``--profile-steps`` steps; (the summary of bench/xprof_summary.py, the new state)."""
     from bench import xprof_summary
 
-    trace_dir = args.profile_dir or tempfile.mkdtemp(prefix=f"mw_profile_{args.remat}_")
-    phase(f"tracing {args.profile_steps} steps into {trace_dir}")
-    try:
-        with jax.profiler.trace(trace_dir):
-            for _ in range(args.profile_steps):
-                state, metrics = compiled(state, batch)
-            jax.block_until_ready((state, metrics))
-        summary = xprof_summary.summarize(xprof_summary.newest_xspace(trace_dir), compiled.as_text(),
-                                          steps=args.profile_steps, top=20)
-    except Exception as e:  # noqa: BLE001 - no profiler (e.g. CUPTI missing) must not lose the timings
-        phase(f"profile failed: {type(e).__name__}: {e}")
-        summary = {"error": f"{type(e).__name__}: {e}"}
+    phase(f"tracing {args.profile_steps} steps into {args.profile_dir or 'a temporary directory'}")
+    box = [state]
+
+    def step():
+        box[0], metrics = compiled(box[0], batch)
+        return box[0], metrics
+
+    summary = xprof_summary.trace_calls(step, args.profile_steps, compiled.as_text(), args.profile_dir, top=20)
+    if "error" in summary:
+        phase(f"profile failed: {summary['error']}")
     else:
         print(f"[remat={args.remat}] " + xprof_summary.format_summary(summary), file=sys.stderr, flush=True)
         phase("profile summarised")
-    if not args.profile_dir:
-        shutil.rmtree(trace_dir, ignore_errors=True)
-        summary.pop("xspace", None)  # removed with it
-    return summary, state
+    return summary, box[0]
 
 
 # ----------------------------------------------------------------------------- parent

@@ -225,6 +225,35 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
     }
 
 
+def trace_calls(call, n: int, hlo_text: str | None, trace_dir: str | None = None, top: int = 25,
+                train: bool = True) -> dict:
+    """Trace ``n`` runs of ``call()`` (each returns what to wait for) with jax.profiler and
+    :func:`summarize` them. Never raises: a profiler failure (e.g. no CUPTI) is the summary's
+    ``"error"``, so the timings it follows stand. A temporary trace directory (no
+    ``trace_dir``) is removed once summarised, and ``"xspace"`` dropped with it."""
+    import shutil
+    import tempfile
+
+    import jax
+
+    tmp = trace_dir is None
+    trace_dir = trace_dir or tempfile.mkdtemp(prefix="mw_profile_")
+    try:
+        with jax.profiler.trace(trace_dir):
+            for _ in range(n):
+                out = call()
+            jax.block_until_ready(out)
+        summary = summarize(newest_xspace(trace_dir), hlo_text, steps=n, top=top, train=train)
+    except Exception as e:  # noqa: BLE001 - the profile is extra; the timings must survive it
+        summary = {"error": f"{type(e).__name__}: {e}"}
+    finally:
+        if tmp:
+            shutil.rmtree(trace_dir, ignore_errors=True)
+    if tmp:
+        summary.pop("xspace", None)
+    return summary
+
+
 def format_summary(s: dict) -> str:
     where = "device" if s["on_device"] else "host (no device plane in the trace)"
     lines = [f"profile of {s['steps']} step(s) on the {where}: {s['kernels']} kernels per step; per step: "

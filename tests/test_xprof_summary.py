@@ -43,6 +43,19 @@ def test_summary_of_a_trace_maps_kernels_to_named_scopes(tmp_path):
     assert "| class |" in xs.format_summary(s)
 
 
+def test_trace_calls_summarises_and_reports_failure_without_raising(tmp_path):
+    f = jax.jit(lambda x: jnp.tanh(x @ x))
+    x = jnp.ones((128, 128))
+    f(x).block_until_ready()
+    s = xs.trace_calls(lambda: f(x), 2, f.lower(x).compile().as_text(), str(tmp_path), train=False)
+    assert "error" not in s and s["steps"] == 2 and s["kernels"] >= 1 and s["xspace"].startswith(str(tmp_path))
+
+    def broken():
+        raise RuntimeError("no CUPTI")
+
+    assert xs.trace_calls(broken, 1, None) == {"error": "RuntimeError: no CUPTI"}
+
+
 def test_a_directory_without_a_trace_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match=str(tmp_path)):
         xs.newest_xspace(str(tmp_path))
