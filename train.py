@@ -94,7 +94,7 @@ def check_resume_config(workdir: pathlib.Path, cfg_dict: dict) -> None:
     if not path.exists():
         return
     old = json.loads(path.read_text())
-    diffs, added = [], []
+    diffs, added = {}, []  # {dotted key: "old -> new"}; settings newer than the run
 
     def walk(a, b, pre):
         for k in sorted(set(a) | set(b)):
@@ -104,18 +104,18 @@ def check_resume_config(workdir: pathlib.Path, cfg_dict: dict) -> None:
             elif k not in a:  # a setting newer than the run: it gets its default
                 added.append(f"{pre}{k}={vb!r}")
             elif va != vb:
-                diffs.append(f"{pre}{k}: {va!r} -> {vb!r}")
+                diffs[pre + k] = f"{va!r} -> {vb!r}"
 
     walk(old, cfg_dict, "")
     if added:
         log.warning("the run's config.json predates these settings; resuming with them at: %s", "; ".join(added))
-    structural = [d for d in diffs if d.startswith(("model.", "data.", "loss."))
-                  and d.split(":")[0] not in PARAM_NEUTRAL_KEYS]
+    structural = [f"{k}: {d}" for k, d in diffs.items()
+                  if k.startswith(("model.", "data.", "loss.")) and k not in PARAM_NEUTRAL_KEYS]
     if structural:
         raise UsageError("--resume with a different model/data/loss config than the run's "
                          f"config.json: {'; '.join(structural)}")
     if diffs:
-        log.warning("resuming with changed settings: %s", "; ".join(diffs))
+        log.warning("resuming with changed settings: %s", "; ".join(f"{k}: {d}" for k, d in diffs.items()))
 
 
 def restore_mismatch(workdir: pathlib.Path, step: int, cfg, error: Exception) -> str:

@@ -192,10 +192,7 @@ def test_pre_stacked_adaln_checkpoint_is_named_as_such():
     msg = str(e.value)
     assert "dit/block_adaln/kernel" in msg and "dit/block_1/adaln/kernel" in msg
     assert "moved into one dit/block_adaln" in msg
-    shapes.pop("dit/block_0/adaln/kernel")
-    shapes.pop("dit/block_0/adaln/bias")
-    shapes.pop("dit/block_1/adaln/kernel")
-    shapes.pop("dit/block_1/adaln/bias")
+    shapes = {k: v for k, v in shapes.items() if "/adaln/" not in k}
     with pytest.raises(ExportError) as e:  # an ordinary mismatch gets no such note
         export.check_params_match(cfg, shapes, "old_run")
     assert "moved into" not in str(e.value)

@@ -283,21 +283,20 @@ def test_resume_from_a_checkpoint_of_other_parameters_names_the_keys(tmp_path):
     stacked = params["dit"].pop("block_adaln")
     for i in range(cfg.model.dit.depth):
         params["dit"][f"block_{i}"]["adaln"] = {"kernel": stacked["kernel"][:, i], "bias": stacked["bias"][i]}
-    saver = ck.Checkpointer(tmp_path, save_every=1, keep=1, async_save=False)
-    saver.save(5, types.SimpleNamespace(step=np.int32(5), params=params, opt_state={}, rng=np.zeros(2, np.uint32)),
-               data_position=5, assets={})
-    saver.close()
+    def save(run_dir):
+        saver = ck.Checkpointer(run_dir, save_every=1, keep=1, async_save=False)
+        saver.save(5, types.SimpleNamespace(step=np.int32(5), params=params, opt_state={},
+                                            rng=np.zeros(2, np.uint32)), data_position=5, assets={})
+        saver.close()
+
+    save(tmp_path)
     msg = mod.restore_mismatch(tmp_path, 5, cfg, ValueError("orbax: tree mismatch\n(dump)"))
     assert msg.startswith("cannot resume: config 'tiny' does not match the parameters in") and "step 5" in msg
     assert "dit/block_adaln/kernel" in msg and "dit/block_0/adaln/kernel" in msg and "moved into" in msg
     # the parameters match, so the mismatch is elsewhere (the optimizer state): orbax's first line
-    cfg_ok = load_config("tiny")
     params["dit"]["block_adaln"] = stacked
     for i in range(cfg.model.dit.depth):
         del params["dit"][f"block_{i}"]["adaln"]
-    saver = ck.Checkpointer(tmp_path / "b", save_every=1, keep=1, async_save=False)
-    saver.save(5, types.SimpleNamespace(step=np.int32(5), params=params, opt_state={}, rng=np.zeros(2, np.uint32)),
-               data_position=5, assets={})
-    saver.close()
-    assert mod.restore_mismatch(tmp_path / "b", 5, cfg_ok, ValueError("orbax: tree mismatch\n(dump)")) \
+    save(tmp_path / "b")
+    assert mod.restore_mismatch(tmp_path / "b", 5, cfg, ValueError("orbax: tree mismatch\n(dump)")) \
         == f"cannot resume from {ck.checkpoint_dir(tmp_path / 'b')} step 5: orbax: tree mismatch"
