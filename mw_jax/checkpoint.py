@@ -34,7 +34,30 @@ def checkpoint_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
     return pathlib.Path(run_dir).absolute() / "checkpoints"
 
 
+# Orbax's default for a replicated jax.Array on a host with several devices is "replica
+# parallel": every replica copies a slice of it to the host, each slice cut by a small compiled
+# program of its own shape. For the many small arrays of a model (norm scales, biases, the
+# step counter) that is one compile each on the first save and nothing gained: on the 8-device
+# CPU mesh the tiny model's first save compiled 257 slice programs, 17 s of 19 on 2 cores.
+# Arrays whose slice per replica would be under this size are copied whole by one replica;
+# larger ones keep the split (orbax turns it off on GPU hosts by itself).
+REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
+
+
+def use_replica_parallel_for_large_arrays_only(min_slice_bytes: int = REPLICA_PARALLEL_MIN_SLICE_BYTES) -> None:
+    """Register orbax's jax.Array handler with ``min_slice_bytes`` (idempotent). Orbax's
+    handlers are process-global; the default one's array-metadata store is kept."""
+    current = ocp.type_handlers.get_type_handler(jax.Array)
+    if getattr(current, "_min_slice_bytes_for_replica_parallel", None) == min_slice_bytes:
+        return
+    handler = ocp.type_handlers.ArrayHandler(
+        array_metadata_store=getattr(current, "_array_metadata_store", None),
+        min_slice_bytes_for_replica_parallel=min_slice_bytes)
+    ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
+
+
 def _handlers() -> dict[str, Any]:
+    use_replica_parallel_for_large_arrays_only()
     return {
         "params": ocp.StandardCheckpointHandler(),
         "train_state": ocp.StandardCheckpointHandler(),

@@ -87,6 +87,48 @@ def test_written_on_8_restores_on_1(run, tmp_path):
     _leaves_equal(jax.device_get(restored), states[1])
 
 
+def test_save_on_a_mesh_compiles_no_program_per_small_replicated_array(tmp_path):
+    """Orbax's default cuts every replicated array into one slice per replica, each with a
+    compiled program of its own shape (the tiny model's first save on 8 devices: 257 programs,
+    17 s on 2 cores). Our handler copies small arrays whole: no program compiled, same values."""
+    import types
+
+    import orbax.checkpoint as ocp
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+
+    mesh = shd.make_mesh(2, 4)
+    tree = {f"a{i}": jax.device_put(np.arange(3 * (i + 7), dtype=np.float32).reshape(3, i + 7) + 0.5,
+                                    NamedSharding(mesh, P()))  # 24 shapes no other test uses
+            for i in range(24)}
+    lowered = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        saver = ck.Checkpointer(tmp_path / "ours", save_every=1, keep=1, async_save=False)
+        saver.save(1, types.SimpleNamespace(step=np.int32(1), params=tree, opt_state={},
+                                            rng=np.zeros(2, np.uint32)), data_position=1, assets={})
+        saver.close()
+        ours = len(lowered)
+        ck.use_replica_parallel_for_large_arrays_only(min_slice_bytes=0)  # orbax's behaviour
+        try:
+            with ocp.StandardCheckpointer() as plain:
+                plain.save(tmp_path / "orbax_default", tree)
+        finally:
+            ck.use_replica_parallel_for_large_arrays_only()
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert ours == 0, ours
+    assert len(lowered) - ours >= len(tree), len(lowered)  # the test would see the old cost
+    back = ck.load_params(tmp_path / "ours")
+    for k, v in tree.items():
+        np.testing.assert_array_equal(back[k], np.asarray(v))
+
+
 def test_keeps_last_n_and_skips_existing(run, tmp_path):
     ts, states = run["ts"], run["states"]
     ckpt = ck.Checkpointer(tmp_path, save_every=1, keep=2)
