@@ -19,6 +19,7 @@ def _run(tmp_path, *extra_env, phases=None, steps=6):
                EVAL_EPISODES="1", PYTHON=sys.executable, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace("--xla_force_host_platform_device_count=8", "")  # one device, as on a GPU host
+    env["XLA_FLAGS"] += " --xla_backend_optimization_level=0"  # compile-bound toy runs: LLVM at level 0
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env["TMPDIR"] = str(tmp_path)
     env.update(dict(extra_env))

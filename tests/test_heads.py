@@ -23,10 +23,9 @@ def _np(tree):
 
 def _perturb(params, seed=0, scale=0.1):
     """Give every leaf (zero-initialised ones too) random values so the test checks each."""
-    leaves, tdef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    return jax.tree_util.tree_unflatten(
-        tdef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    rng = np.random.default_rng(seed)  # numpy: no small program compiled per leaf
+    return jax.tree_util.tree_map(lambda x: np.asarray(x) + np.asarray(scale * rng.standard_normal(x.shape), x.dtype),
+                                  params)
 
 
 def ln(x, p, eps=1e-5):

@@ -22,9 +22,11 @@ def _obs(batch):
 
 
 def _perturbed(params, scale=0.05):
-    leaves, tdef = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
-    return jax.tree_util.tree_unflatten(tdef, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+    """Every leaf plus seeded noise. Drawn with numpy: a jax.random.normal per leaf compiled
+    ~150 small programs, 8 s of each test that called this on 2 CPU cores."""
+    rng = np.random.default_rng(7)
+    return jax.tree_util.tree_map(lambda x: np.asarray(x) + np.asarray(scale * rng.standard_normal(x.shape), x.dtype),
+                                  params)
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
