@@ -40,7 +40,7 @@ def checkpoint_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
 # step counter) that is one compile each on the first save and nothing gained: on the 8-device
 # CPU mesh the tiny model's first save compiled 257 slice programs, 17 s of 19 on 2 cores.
 # Arrays whose slice per replica would be under this size are copied whole by one replica;
-# larger ones keep the split (orbax turns it off on GPU hosts by itself).
+# larger ones keep the split (orbax turns it off by itself only where JAX_PLATFORMS names a GPU).
 REPLICA_PARALLEL_MIN_SLICE_BYTES = 1 << 20
 
 
