@@ -53,7 +53,13 @@ def use_replica_parallel_for_large_arrays_only(min_slice_bytes: int = REPLICA_PA
     handler = ocp.type_handlers.ArrayHandler(
         array_metadata_store=getattr(current, "_array_metadata_store", None),
         min_slice_bytes_for_replica_parallel=min_slice_bytes)
-    ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
+    absl_log = logging.getLogger("absl")  # orbax warns on every override; this one is meant
+    quiet = lambda record: "Type handler registry" not in record.getMessage()  # noqa: E731
+    absl_log.addFilter(quiet)
+    try:
+        ocp.type_handlers.register_type_handler(jax.Array, handler, override=True)
+    finally:
+        absl_log.removeFilter(quiet)
 
 
 def _handlers() -> dict[str, Any]:
