@@ -23,7 +23,7 @@ def _obs(batch):
 
 def _perturbed(params, scale=0.05):
     """Every leaf plus seeded noise. Drawn with numpy: a jax.random.normal per leaf compiled
-    ~150 small programs, 8 s of each test that called this on 2 CPU cores."""
+    ~150 small programs, 8 s on 2 CPU cores the first time."""
     rng = np.random.default_rng(7)
     return jax.tree_util.tree_map(lambda x: np.asarray(x) + np.asarray(scale * rng.standard_normal(x.shape), x.dtype),
                                   params)
