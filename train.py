@@ -127,7 +127,7 @@ def restore_mismatch(workdir: pathlib.Path, step: int, cfg, error: Exception) ->
 
     where = f"{checkpoint.checkpoint_dir(workdir)} step {step}"
     try:
-        check_params_match(cfg, param_shapes(checkpoint.load_params(workdir, step)), where)
+        check_params_match(cfg, param_shapes(checkpoint.load_param_metadata(workdir, step)), where)
     except ExportError as e:
         return f"cannot resume: {e}"
     first = (str(error).strip().splitlines() or [type(error).__name__])[0]

@@ -180,6 +180,21 @@ def _resolve_step(mngr: ocp.CheckpointManager, run_dir, step: int | None) -> int
     return step
 
 
+def _params_metadata(mngr: ocp.CheckpointManager, step: int):
+    meta = mngr.item_metadata(step)["params"]
+    return getattr(meta, "tree", meta)  # newer orbax wraps the tree
+
+
+def load_param_metadata(run_dir: str | pathlib.Path, step: int | None = None):
+    """The parameter tree of checkpoint ``step`` (default: the latest) as orbax's metadata:
+    each leaf's ``shape`` and ``dtype``, read from the checkpoint's metadata, no array loaded."""
+    mngr = _read_only_manager(run_dir)
+    try:
+        return _params_metadata(mngr, _resolve_step(mngr, run_dir, step))
+    finally:
+        mngr.close()
+
+
 def load_params(run_dir: str | pathlib.Path, step: int | None = None, shardings: Any = None):
     """The parameter tree of checkpoint ``step`` (default: the latest) of ``run_dir``.
 
@@ -190,8 +205,7 @@ def load_params(run_dir: str | pathlib.Path, step: int | None = None, shardings:
     mngr = _read_only_manager(run_dir)
     try:
         step = _resolve_step(mngr, run_dir, step)
-        meta = mngr.item_metadata(step)["params"]
-        meta = getattr(meta, "tree", meta)  # newer orbax wraps the tree
+        meta = _params_metadata(mngr, step)
         if shardings is None:
             shardings = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         if isinstance(shardings, jax.sharding.Sharding):

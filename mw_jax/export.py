@@ -286,9 +286,9 @@ def _read_run(run_dir: pathlib.Path, step: int | None):
     if "config" not in assets:
         raise ExportError(f"checkpoint {step} of {run_dir} has no config in its assets")
     cfg = _config_from_dict(assets["config"], f"{run_dir} step {step}")
-    params = checkpoint.load_params(run_dir, step)
-    check_params_match(cfg, param_shapes(params), f"{run_dir} step {step}")
-    return step, assets, cfg, params
+    # checked on the metadata, so a mismatched checkpoint is refused before its arrays are read
+    check_params_match(cfg, param_shapes(checkpoint.load_param_metadata(run_dir, step)), f"{run_dir} step {step}")
+    return step, assets, cfg, checkpoint.load_params(run_dir, step)
 
 
 def export_checkpoint(run_dir: str | os.PathLike, out_dir: str | os.PathLike, step: int | None = None,
