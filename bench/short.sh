@@ -61,7 +61,8 @@ part() {  # part NAME TIMEOUT CMD...: run, log to $S/NAME.log, record rc and sec
 run_part() {  # one part by name (the parts are run in the order SHORT_PARTS gives them)
   case $1 in
     options_step)
-      part train_step_options 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
+      part train_step_options 340 "$PY" bench/train_step.py --config "$CONFIG" \
+        --remat "${SHORT_OPTIONS_REMAT:-dots,dots+decoder=none,dots_attn,dots_attn+decoder=none}" \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn ;;
     options_cast)
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \

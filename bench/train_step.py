@@ -4,6 +4,11 @@
     python bench/train_step.py --config configs/tiny.py --remat none,full --steps 5
     python bench/train_step.py --remat dots train.mesh_fsdp=1 model.dtype=bfloat16
     python bench/train_step.py --remat dots,dots_attn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels
+    python bench/train_step.py --remat dots,dots+decoder=none,dots+decoder=none+dit=none
+
+A ``--remat`` item is a policy (``model.remat``), optionally followed by ``+tower=policy``
+parts for a tower's own policy (``model.<tower>.remat``, tower = vision | decoder | dit):
+``dots+decoder=none`` recomputes the ViT's and the DiT's activations but keeps the decoder's.
 
 Each remat policy runs in its own child process (so ``peak_bytes_in_use`` is that
 policy's peak and one OOM does not end the sweep). A child: builds the config with
@@ -55,7 +60,8 @@ def parse_args(argv=None):
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     p.add_argument("--batch", type=int, default=16, help="global batch size")
     p.add_argument("--remat", default="none,dots,full",
-                   help="comma-separated remat policies (mw_jax.config.REMAT_POLICIES: none, full, dots, dots_attn)")
+                   help="comma-separated remat policies (mw_jax.config.REMAT_POLICIES: none, full, dots, "
+                        "dots_attn), each optionally with +tower=policy parts (tower: vision, decoder, dit)")
     p.add_argument("--steps", type=int, default=10, help="timed steps")
     p.add_argument("--warmup", type=int, default=3, help="untimed steps after compilation")
     p.add_argument("--matmul", type=int, default=None, help="matmul size (default 8192 on GPU, 1024 on CPU)")
@@ -66,11 +72,37 @@ def parse_args(argv=None):
     p.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    named_towers = set()
+    for item in [r.strip() for r in args.remat.split(",") if r.strip()]:
+        try:
+            named_towers |= {k.split(".")[1] for k in remat_overrides(item)[1:]}
+        except ValueError as e:
+            p.error(str(e))
     for item in args.overrides:
         key = item.split("=", 1)[0].strip()
         if key in OWN_FLAGS:  # the child appends its own value, which would silently win
             p.error(f"{item!r}: set {key} with {OWN_FLAGS[key]}, not as an override")
+        if key in {f"model.{t}.remat" for t in named_towers}:
+            p.error(f"{item!r}: {key} is also set by a --remat item's +{key.split('.')[1]}= part")
     return args
+
+
+REMAT_TOWERS = ("vision", "decoder", "dit")
+
+
+def remat_overrides(item: str) -> list[str]:
+    """A --remat item -> its config overrides: ``"dots+decoder=none"`` ->
+    ``["model.remat=dots", "model.decoder.remat=none"]`` (the values are checked by the config).
+    ValueError, naming the part, for a part that is not ``tower=policy`` with a known tower."""
+    base, *parts = item.split("+")
+    out = [f"model.remat={base}"]
+    for part in parts:
+        tower, eq, policy = part.partition("=")
+        if not eq or tower not in REMAT_TOWERS or not policy:
+            raise ValueError(f"--remat item {item!r}: part {part!r} is not tower=policy "
+                             f"with tower one of {', '.join(REMAT_TOWERS)}")
+        out.append(f"model.{tower}.remat={policy}")
+    return out
 
 
 # config keys this script sets from its own flags (after the positional overrides)
@@ -161,7 +193,7 @@ def run_child(args) -> dict:
     from mw_jax.policy import MotionWeavePolicy
 
     remat = args.remat
-    cfg = load_config(args.config, [*args.overrides, f"model.remat={remat}",
+    cfg = load_config(args.config, [*args.overrides, *remat_overrides(remat),
                                     f"train.batch_size={args.batch}"])
     device = jax.devices()[0]
     phase(f"device {device.device_kind} ({device.platform}); building the train step")

@@ -35,6 +35,11 @@ class ConfigError(ValueError):
 # attention outputs (and a fused kernel's softmax statistics), so the backward does not
 # re-run the attention forward.
 REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
+# model.vision.remat / model.decoder.remat / model.dit.remat: a tower's own policy, or
+# "inherit" (the default) for model.remat. A tower-wise mix trades memory where it is cheap:
+# e.g. remat=dots with model.decoder.remat=none keeps the decoder's activations (its 4.8k
+# tokens at batch 16) and recomputes only the ViT's (16.4k tokens).
+INHERIT_REMAT = "inherit"
 MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
 CAST_PARAMS = ("none", "bf16_kernels")  # train.cast_params
 
@@ -71,6 +76,8 @@ class VisionConfig:
     # mw_jax.vision.pallas_self_attention; one device per replica). Not a checkpoint
     # property: --init-from keeps it.
     attention_impl: str | None = None
+    # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
+    remat: str = "inherit"
 
     @property
     def grid(self) -> int:
@@ -101,6 +108,8 @@ class DecoderConfig:
     tie_word_embeddings: bool = False
     # The policy never reads logits; the head is kept for parity tests and export.
     with_lm_head: bool = True
+    # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
+    remat: str = "inherit"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,6 +144,8 @@ class DiTConfig:
     # unroll factor of the blocks' nn.scan under model.scan_layers (same params; >= depth:
     # no loop left, so XLA can capture the ten sampling steps' blocks in CUDA graphs)
     scan_unroll: int = 1
+    # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
+    remat: str = "inherit"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +184,12 @@ class ModelConfig:
     # the Euler sampling loop unrolled
     scan_unroll: int = 1
     euler_unroll: bool = False
+
+    def tower_remat(self, tower: str) -> str:
+        """The remat policy of ``tower`` ("vision" | "decoder" | "dit"): its own
+        ``model.<tower>.remat`` unless that is "inherit", else ``model.remat``."""
+        own = getattr(self, tower).remat
+        return self.remat if own == INHERIT_REMAT else own
 
     @property
     def num_visual_tokens(self) -> int:
@@ -292,6 +309,11 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
     if m.remat not in REMAT_POLICIES:
         raise ConfigError(f"model.remat must be one of {', '.join(map(repr, REMAT_POLICIES))}, got {m.remat!r}")
+    for tower in ("vision", "decoder", "dit"):
+        own = getattr(m, tower).remat
+        if own != INHERIT_REMAT and own not in REMAT_POLICIES:
+            raise ConfigError(f"model.{tower}.remat must be 'inherit' or one of "
+                              f"{', '.join(map(repr, REMAT_POLICIES))}, got {own!r}")
     if m.dtype not in ("float32", "bfloat16", "float16"):
         raise ConfigError(f"model.dtype must be float32, bfloat16 or float16, got {m.dtype!r}")
     if m.dit.condition not in ("prefix", "add", "cross"):

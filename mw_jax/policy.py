@@ -61,7 +61,7 @@ class MotionWeave(nn.Module):
     def setup(self):
         c = self.cfg
         dtype = as_dtype(c.dtype)
-        self.vlm = VLM(policy_model_config(c), num_action_queries=c.aimg.num_queries, remat=c.remat)
+        self.vlm = VLM(policy_model_config(c), num_action_queries=c.aimg.num_queries)
         self.proprio = ProprioEncoder(c.proprio_width, dtype)
         if c.use_aimg:
             self.aimg = AIMG(c.aimg, dtype)
@@ -69,7 +69,7 @@ class MotionWeave(nn.Module):
             self.hrc = HRC(c.hrc, dtype)
         elif c.use_aimg:
             self.m_to_context = nn.Dense(c.decoder.hidden_size, dtype=dtype)
-        self.dit = ActionDiT(c.dit, c.action_dim, c.action_horizon, dtype, c.remat, c.scan_layers)
+        self.dit = ActionDiT(c.dit, c.action_dim, c.action_horizon, dtype, c.tower_remat("dit"), c.scan_layers)
 
     def encode(self, obs):
         """obs -> (context (B, N_c, D), P (B, d_p), attention logits (B, H_q, N_v) or None)."""

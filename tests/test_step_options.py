@@ -164,7 +164,9 @@ def test_cast_params_mask_of_the_tiny_policy():
 
 def test_dots_attn_and_cast_params_keep_loss_and_gradients():
     base = [*BF16_SCANNED, "model.use_aimg=false", "model.use_hrc=false"]
-    variants = {"defaults": [], "dots_attn+cast": ["model.remat=dots_attn", "train.cast_params=bf16_kernels"]}
+    # the second variant also mixes policies by tower (model.dit.remat: tests/test_tower_remat.py)
+    variants = {"defaults": [], "dots_attn+cast": ["model.remat=dots_attn", "model.dit.remat=full",
+                                                   "train.cast_params=bf16_kernels"]}
     results = {}
     params = batch = None
     for name, overrides in variants.items():
