@@ -18,6 +18,10 @@
 #      unrolled (model.euler_unroll=true model.dit.scan_unroll=12; same params, towers still
 #      scanned), with --breakdown and a 3-call profile: the DiT alone out of any loop, so XLA's
 #      default command buffers can capture its ~1300 small kernels. Not in the default parts
+#   4c. unrolled_all: as 4b, and the towers' scans unrolled too (model.scan_unroll=28): no while
+#      loop left in the program at all, compiled with --xla_gpu_autotune_level=0 (the autotuner is
+#      what kept the unscanned towers' compile over 120 s; SHORT_AUTOTUNE_LEVEL sets it). Not in
+#      the default parts; compare its rows with the latency part's only at the same autotune level
 #   5. step: the train step with XLA attention and a 2-step profile (the per-component split)
 #   6. latency: policy latency with cuDNN attention, default command buffers, with --breakdown
 #      (the encoder alone, so the ten DiT steps' share of the batch-1 time shows) and a 3-call
@@ -26,9 +30,11 @@
 #      session) and the whole velocity at every step (stepwise; its adaLN is one stacked product
 #      a step, where the program measured before ran 12)
 #   0. options: the step options of the tenth session (docs/TRAINING.md, "Step options"), each
-#      against remat=dots in the same call: --remat dots,dots_attn, once with the defaults and
-#      once with train.mu_dtype=bfloat16 train.cast_params=bf16_kernels (four children of ~75 s;
-#      cuDNN ViT attention), then tests/test_remat_attention.py and test_attention_impl.py on the
+#      against remat=dots in the same call. options_step: --remat
+#      dots,dots+decoder=none,dots_attn,dots_attn+decoder=none (the thirteenth session's tower mix:
+#      the decoder's activations kept; SHORT_OPTIONS_REMAT sets the list; four children of ~75 s,
+#      cuDNN ViT attention); options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
+#      train.cast_params=bf16_kernels; options_tests: tests/test_remat_attention.py and test_attention_impl.py on the
 #      GPU's jax (its GPU-only cuDNN/Pallas checks cover the tower padding; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md);
@@ -89,6 +95,12 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part latency_unrolled "${SHORT_UNROLLED_TIMEOUT:-240}" "$PY" bench/policy_latency.py --config "$CONFIG" \
         --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --breakdown --profile-calls 3 \
         --json "$S/latency_unrolled.json" model.vision.attention_impl=cudnn model.euler_unroll=true model.dit.scan_unroll=12 ;;
+    unrolled_all)
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=${SHORT_AUTOTUNE_LEVEL:-0}" \
+        part latency_unrolled_all "${SHORT_UNROLLED_TIMEOUT:-240}" "$PY" bench/policy_latency.py --config "$CONFIG" \
+        --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 --param-dtype bfloat16 --breakdown \
+        --json "$S/latency_unrolled_all.json" model.vision.attention_impl=cudnn model.euler_unroll=true \
+        model.dit.scan_unroll=12 model.scan_unroll=28 ;;
     step)
       part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
         --batch "$B" --steps 10 --profile-steps 2 --timeout 145 ;;
@@ -109,7 +121,7 @@ parts & P=$!
 while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
 tar czf "$OUT/short.tgz" -C "$S" .
 cat "$S/machine.txt"
-for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled train_step latency_cudnn; do
+for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done
