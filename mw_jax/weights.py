@@ -258,7 +258,8 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
         mlp_dim=int(vc.get("intermediate_size", base.vision.mlp_dim)),
         layer_norm_eps=float(vc.get("layer_norm_eps", base.vision.layer_norm_eps)),
         qkv_bias=qkv_bias, use_qk_norm=qk_norm, layer_scale_init=ls_init,
-        attention_impl=base.vision.attention_impl)  # a runtime choice, not the checkpoint's
+        attention_impl=base.vision.attention_impl,  # runtime choices, not the checkpoint's
+        remat=base.vision.remat)
     decoder = DecoderConfig(
         vocab_size=int(tc.get("vocab_size", base.decoder.vocab_size)),
         hidden_size=hidden,
@@ -270,7 +271,7 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
         rope_theta=float(rope.get("rope_theta", tc.get("rope_theta", base.decoder.rope_theta))),
         rms_norm_eps=float(tc.get("rms_norm_eps", base.decoder.rms_norm_eps)),
         tie_word_embeddings=bool(tie),
-        with_lm_head=base.decoder.with_lm_head)
+        with_lm_head=base.decoder.with_lm_head, remat=base.decoder.remat)
     projector = ProjectorConfig(downsample_ratio=float(hf.get("downsample_ratio", 0.5)),
                                 layer_norm_eps=base.projector.layer_norm_eps)
     if layout == "hf":

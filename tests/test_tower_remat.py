@@ -71,6 +71,17 @@ def test_tower_remat_inherits_and_is_validated_by_name():
             load_config("tiny", [f"model.{tower}.remat=dot"])
 
 
+def test_tower_remat_survives_a_config_derived_from_a_checkpoint():
+    """--init-from derives the towers' shapes from the checkpoint's config.json; the towers'
+    remat is a runtime choice and must come from the run's config, as attention_impl does."""
+    from mw_jax.weights import derive_model_config, hf_config_dict
+
+    base = load_config("tiny", ["model.vision.remat=full", "model.decoder.remat=none", "model.dit.remat=dots"]).model
+    derived = derive_model_config(hf_config_dict(base), base=base)
+    assert (derived.vision.remat, derived.decoder.remat, derived.dit.remat) == ("full", "none", "dots")
+    assert derived.vision.num_layers == base.vision.num_layers  # the shapes did come from the dict
+
+
 def test_bench_remat_items_name_tower_policies():
     from bench import train_step
 
