@@ -10,9 +10,9 @@ A ``--remat`` item is a policy (``model.remat``), optionally followed by ``+towe
 parts for a tower's own policy (``model.<tower>.remat``, tower = vision | decoder | dit):
 ``dots+decoder=none`` recomputes the ViT's and the DiT's activations but keeps the decoder's.
 
-Each remat policy runs in its own child process (so ``peak_bytes_in_use`` is that
-policy's peak and one OOM does not end the sweep). A child: builds the config with
-``model.remat=<policy>`` and ``train.batch_size=--batch``; creates the parameters and
+Each --remat item runs in its own child process (so ``peak_bytes_in_use`` is that
+item's peak and one OOM does not end the sweep). A child: builds the config with
+the item's remat settings and ``train.batch_size=--batch``; creates the parameters and
 optimizer state directly on device (``jax.jit(init, out_shardings=...)``); compiles the
 step (timed); runs ``--warmup`` steps, then ``--steps`` timed steps, each ended by
 ``block_until_ready``; reads the device's peak memory; frees the state and times an
