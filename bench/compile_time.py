@@ -90,13 +90,16 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=int, default=1200, help="seconds per variant")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    sys.path.insert(0, str(REPO_ROOT))
+    from bench.train_step import remat_items
+
     if args.child is not None:
         print(TAG + json.dumps(child(args.config, args.child, args.remat, args.batch, args.overrides,
                                      args.skip_init)), flush=True)
         return 0
     rows = []
     for scan in [s.strip() for s in args.scan.split(",") if s.strip()]:
-        for remat in [r.strip() for r in args.remat.split(",") if r.strip()]:
+        for remat in remat_items(args.remat):
             cmd = [sys.executable, __file__, "--config", args.config, "--remat", remat, "--batch", str(args.batch),
                    *(["--skip-init"] if args.skip_init else []), "--child", scan, *args.overrides]
             print(f"== scan_layers={scan} remat={remat}", file=sys.stderr, flush=True)

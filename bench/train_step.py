@@ -72,28 +72,30 @@ def parse_args(argv=None):
     p.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
-    named_towers = set()
-    for item in [r.strip() for r in args.remat.split(",") if r.strip()]:
-        try:
-            named_towers |= {k.split(".")[1] for k in remat_overrides(item)[1:]}
-        except ValueError as e:
-            p.error(str(e))
+    try:  # the tower keys the items set (the child appends them, so they would silently win too)
+        item_keys = {o.split("=", 1)[0] for item in remat_items(args.remat) for o in remat_overrides(item)[1:]}
+    except ValueError as e:
+        p.error(str(e))
     for item in args.overrides:
         key = item.split("=", 1)[0].strip()
         if key in OWN_FLAGS:  # the child appends its own value, which would silently win
             p.error(f"{item!r}: set {key} with {OWN_FLAGS[key]}, not as an override")
-        if key in {f"model.{t}.remat" for t in named_towers}:
+        if key in item_keys:
             p.error(f"{item!r}: {key} is also set by a --remat item's +{key.split('.')[1]}= part")
     return args
 
 
-REMAT_TOWERS = ("vision", "decoder", "dit")
+def remat_items(spec: str) -> list[str]:
+    """``--remat`` "dots, dots+decoder=none" -> ["dots", "dots+decoder=none"]."""
+    return [r.strip() for r in spec.split(",") if r.strip()]
 
 
 def remat_overrides(item: str) -> list[str]:
     """A --remat item -> its config overrides: ``"dots+decoder=none"`` ->
     ``["model.remat=dots", "model.decoder.remat=none"]`` (the values are checked by the config).
     ValueError, naming the part, for a part that is not ``tower=policy`` with a known tower."""
+    from mw_jax.config import REMAT_TOWERS
+
     base, *parts = item.split("+")
     out = [f"model.remat={base}"]
     for part in parts:
@@ -393,7 +395,7 @@ def main(argv=None) -> int:
         print(RESULT_TAG + json.dumps(run_child(args)), flush=True)
         return 0
     results = []
-    for remat in [r.strip() for r in args.remat.split(",") if r.strip()]:
+    for remat in remat_items(args.remat):
         cmd = [sys.executable, __file__, "--child", "--config", args.config, "--batch", str(args.batch),
                "--remat", remat, "--steps", str(args.steps), "--warmup", str(args.warmup),
                *(["--matmul", str(args.matmul)] if args.matmul else []),

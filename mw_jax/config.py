@@ -40,6 +40,7 @@ REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
 # e.g. remat=dots with model.decoder.remat=none keeps the decoder's activations (its 4.8k
 # tokens at batch 16) and recomputes only the ViT's (16.4k tokens).
 INHERIT_REMAT = "inherit"
+REMAT_TOWERS = ("vision", "decoder", "dit")
 MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
 CAST_PARAMS = ("none", "bf16_kernels")  # train.cast_params
 
@@ -309,7 +310,7 @@ def validate(cfg: Config) -> None:
             raise ConfigError(f"{key} must be an integer >= 1, got {v!r}")
     if m.remat not in REMAT_POLICIES:
         raise ConfigError(f"model.remat must be one of {', '.join(map(repr, REMAT_POLICIES))}, got {m.remat!r}")
-    for tower in ("vision", "decoder", "dit"):
+    for tower in REMAT_TOWERS:
         own = getattr(m, tower).remat
         if own != INHERIT_REMAT and own not in REMAT_POLICIES:
             raise ConfigError(f"model.{tower}.remat must be 'inherit' or one of "

@@ -1,7 +1,6 @@
 """InternVL3 vision-language backbone with appended action queries, Flax linen.
 
-  VLM(cfg: ModelConfig, num_action_queries N_a, remat=None -> cfg.remat; model.vision.remat and
-      model.decoder.remat, unless "inherit", override either for their tower)
+  VLM(cfg: ModelConfig, num_action_queries N_a); each tower's remat is cfg.tower_remat(tower)
   __call__(pixel_values (B,S,S,3) float, tokens (B,L) int32, token_mask (B,L) bool) -> dict
       A      (B, N_a, D)  decoder last hidden state at the appended action-query positions
       V      (B, N_v, D)  decoder last hidden state at the image (<IMG_CONTEXT>) positions
@@ -24,8 +23,6 @@ bicubic resize (jax.image.resize, Keys a=-0.5 like PIL, antialiased when shrinki
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import flax.linen as nn
 import jax
@@ -82,15 +79,13 @@ class VLM(nn.Module):
 
     cfg: ModelConfig
     num_action_queries: int = 4
-    remat: str | None = None
 
     def setup(self):
         dtype = as_dtype(self.cfg.dtype)
-        cfg = self.cfg if self.remat is None else dataclasses.replace(self.cfg, remat=self.remat)
-        self.vision = InternViT(self.cfg.vision, dtype, cfg.tower_remat("vision"), self.cfg.scan_layers,
+        self.vision = InternViT(self.cfg.vision, dtype, self.cfg.tower_remat("vision"), self.cfg.scan_layers,
                                 scan_unroll=self.cfg.scan_unroll)
         self.projector = Projector(self.cfg, dtype)
-        self.decoder = Qwen2Decoder(self.cfg.decoder, dtype, cfg.tower_remat("decoder"), self.cfg.scan_layers,
+        self.decoder = Qwen2Decoder(self.cfg.decoder, dtype, self.cfg.tower_remat("decoder"), self.cfg.scan_layers,
                                     self.cfg.scan_unroll)
         self.action_queries = self.param("action_queries", nn.initializers.normal(0.02),
                                          (self.num_action_queries, self.cfg.decoder.hidden_size), jnp.float32)

@@ -60,7 +60,7 @@ import ml_dtypes
 import numpy as np
 
 from mw_jax import config as mwc
-from mw_jax.config import Config, DecoderConfig, ModelConfig, ProjectorConfig, VisionConfig
+from mw_jax.config import Config, ModelConfig
 
 CACHE_VERSION = "1"
 STATS = {"conversions": 0, "cache_hits": 0, "cache_writes": 0}  # counters (tests, logging)
@@ -249,7 +249,10 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
     tie = hf.get("tie_word_embeddings", tc.get("tie_word_embeddings", base.decoder.tie_word_embeddings))
     if layout == "opengvlab":
         tie = tc.get("tie_word_embeddings", False)
-    vision = VisionConfig(
+    # the checkpoint's shapes replace base's; runtime choices (attention_impl, remat, with_lm_head)
+    # stay the run's
+    vision = dataclasses.replace(
+        base.vision,
         image_size=_pair(vc.get("image_size", hf.get("force_image_size", base.vision.image_size))),
         patch_size=_pair(vc.get("patch_size", base.vision.patch_size)),
         hidden_size=int(vc.get("hidden_size", base.vision.hidden_size)),
@@ -257,10 +260,9 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
         num_heads=int(vc.get("num_attention_heads", base.vision.num_heads)),
         mlp_dim=int(vc.get("intermediate_size", base.vision.mlp_dim)),
         layer_norm_eps=float(vc.get("layer_norm_eps", base.vision.layer_norm_eps)),
-        qkv_bias=qkv_bias, use_qk_norm=qk_norm, layer_scale_init=ls_init,
-        attention_impl=base.vision.attention_impl,  # runtime choices, not the checkpoint's
-        remat=base.vision.remat)
-    decoder = DecoderConfig(
+        qkv_bias=qkv_bias, use_qk_norm=qk_norm, layer_scale_init=ls_init)
+    decoder = dataclasses.replace(
+        base.decoder,
         vocab_size=int(tc.get("vocab_size", base.decoder.vocab_size)),
         hidden_size=hidden,
         intermediate_size=int(tc.get("intermediate_size", base.decoder.intermediate_size)),
@@ -270,10 +272,8 @@ def derive_model_config(hf: dict, path=None, base: ModelConfig | None = None) ->
         head_dim=int(tc.get("head_dim") or hidden // heads),
         rope_theta=float(rope.get("rope_theta", tc.get("rope_theta", base.decoder.rope_theta))),
         rms_norm_eps=float(tc.get("rms_norm_eps", base.decoder.rms_norm_eps)),
-        tie_word_embeddings=bool(tie),
-        with_lm_head=base.decoder.with_lm_head, remat=base.decoder.remat)
-    projector = ProjectorConfig(downsample_ratio=float(hf.get("downsample_ratio", 0.5)),
-                                layer_norm_eps=base.projector.layer_norm_eps)
+        tie_word_embeddings=bool(tie))
+    projector = dataclasses.replace(base.projector, downsample_ratio=float(hf.get("downsample_ratio", 0.5)))
     if layout == "hf":
         image_token_id = int(hf.get("image_token_id", base.image_token_id))
     else:
