@@ -24,15 +24,18 @@ import sys
 import time
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+from bench.train_step import remat_items, remat_overrides  # noqa: E402  (stdlib-only at import)
+
 TAG = "COMPILE_RESULT "
 
 
 def child(config: str, scan: str, remat: str, batch: int, overrides=(), skip_init: bool = False) -> dict:
-    sys.path.insert(0, str(REPO_ROOT))
     import jax
     import jax.numpy as jnp
 
-    from bench.train_step import remat_overrides
     from mw_jax import sharding as shd
     from mw_jax import training
     from mw_jax.config import load_config
@@ -90,9 +93,6 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=int, default=1200, help="seconds per variant")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    sys.path.insert(0, str(REPO_ROOT))
-    from bench.train_step import remat_items
-
     if args.child is not None:
         print(TAG + json.dumps(child(args.config, args.child, args.remat, args.batch, args.overrides,
                                      args.skip_init)), flush=True)
