@@ -77,9 +77,11 @@ def test_tower_remat_survives_a_config_derived_from_a_checkpoint():
     from mw_jax.weights import derive_model_config, hf_config_dict
 
     base = load_config("tiny", ["model.vision.remat=full", "model.decoder.remat=none", "model.dit.remat=dots"]).model
-    derived = derive_model_config(hf_config_dict(base), base=base)
+    hf = hf_config_dict(base)
+    hf["vision_config"]["num_hidden_layers"] = base.vision.num_layers + 1  # a shape only the dict has
+    derived = derive_model_config(hf, base=base)
     assert (derived.vision.remat, derived.decoder.remat, derived.dit.remat) == ("full", "none", "dots")
-    assert derived.vision.num_layers == base.vision.num_layers  # the shapes did come from the dict
+    assert derived.vision.num_layers == base.vision.num_layers + 1  # the shapes did come from the dict
 
 
 def test_bench_remat_items_name_tower_policies():
