@@ -16,24 +16,14 @@ from mw_jax import checkpoint, envs, evaluation, export, seeds
 from mw_jax.config import load_config, to_dict
 from mw_jax.policy import MotionWeavePolicy
 
+from random_params import random_params  # noqa: E402
+
 TABLE_HEADER = "| Method | Pick Place | Disassemble | Stick Pull | Assembly | Shelf Place | Hand Insert | Avg. |"
 EPISODE_KEYS = {"task", "episode", "seed", "success", "first_success_step", "steps"}
 
 
 def _random_params(cfg, seed=0):
-    abstract = jax.eval_shape(MotionWeavePolicy(cfg).init, jax.random.PRNGKey(0))
-    rng = np.random.default_rng(seed)
-
-    def fill(path, x):
-        noise = rng.standard_normal(x.shape).astype(np.float32)
-        name = str(getattr(path[-1], "key", path[-1]))
-        if name == "scale":
-            return 1.0 + 0.02 * noise
-        if name == "kernel" and len(x.shape) >= 2:
-            return noise / np.sqrt(int(np.prod(x.shape[:-1])))
-        return 0.02 * noise
-
-    return jax.tree_util.tree_map_with_path(fill, abstract)
+    return random_params(MotionWeavePolicy(cfg), seed)
 
 
 @pytest.fixture(scope="module")

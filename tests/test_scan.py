@@ -11,6 +11,8 @@ from mw_jax import sharding as shd
 from mw_jax.config import load_config
 from mw_jax.policy import MotionWeavePolicy
 
+from random_params import random_params  # noqa: E402
+
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
 RULES = shd.fsdp_rules(min_size=256)
 
@@ -56,24 +58,31 @@ def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
 @pytest.mark.parametrize("remat", ["full"])  # the full config's policy (none: the same code path without nn.remat)
 def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     """One AdamW step of the scanned model on a 2x4 mesh == the unrolled model's on 1 device
-    (fp32, <= 1e-5), from the same parameters; the layer axis of every stacked leaf is whole."""
+    (fp32, <= 1e-5), from the same random parameters (a real init zeroes the DiT's and HRC's
+    gradients, tests/random_params.py); the layer axis of every stacked leaf is whole."""
     pu, ps = _pair(f"model.remat={remat}")
     batch = pu.fake_batch(pu.cfg.train.batch_size, seed=0)
     ts_u = training.make_train_step(pu, pu.cfg, shd.make_mesh(1, 1, jax.devices()[:1]), RULES, FAST_CPU_COMPILE)
     mesh = shd.make_mesh(2, 4)
     ts_s = training.make_train_step(ps, ps.cfg, mesh, RULES, FAST_CPU_COMPILE)
-    params_u = _host(jax.jit(pu.init)(jax.random.PRNGKey(0)))
+    params_u = random_params(pu)
     rng = jax.random.PRNGKey(1)
     state_u, met_u = ts_u.step(ts_u.init_from_params(params_u, rng), ts_u.shard(batch))
     state_s, met_s = ts_s.step(ts_s.init_from_params(scan.stack_layers(params_u), rng), ts_s.shard(batch))
-    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
-        assert abs(float(met_u[k]) - float(met_s[k])) <= 1e-5, k
+    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):  # grad_norm ~30 here: relative
+        assert abs(float(met_u[k]) - float(met_s[k])) <= 1e-5 * max(1.0, abs(float(met_u[k]))), k
     # the gradients themselves, leaf by leaf
     loss_u = lambda p: pu.compute_loss(p, batch, rng)[0]  # noqa: E731
     loss_s = lambda p: ps.compute_loss(p, batch, rng)[0]  # noqa: E731
     g_u = scan.stack_layers(_host(jax.jit(jax.grad(loss_u))(params_u)))
     g_s = _host(jax.jit(jax.grad(loss_s))(scan.stack_layers(params_u)))
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-7), g_u, g_s)
+    # float32 sums in another order: each leaf to 1e-4 of its largest entry (1e-7 at least: a
+    # leaf whose gradient is 0 in exact arithmetic holds float noise of ~1e-10 on both sides)
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_u)[0], jax.tree_util.tree_leaves(g_s)):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=max(1e-7, 1e-4 * float(np.max(np.abs(a)))),
+                                   err_msg=shd.path_name(path))
+    dead = [shd.path_name(p) for p, g in jax.tree_util.tree_flatten_with_path(g_u)[0] if not np.any(g)]
+    assert not dead, f"zero gradients compare nothing: {dead[:5]}"
     want = scan.stack_layers(_host(state_u.params))
     got = _host(state_s.params)
     diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), want, got)
@@ -86,12 +95,21 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     assert sum(any(a is not None for a in x.sharding.spec) for _, x in stacked) > 10  # the rest is FSDP
 
 
+def _noise(policy, batch, rng):
+    """The sampler's starting noise: what ``infer`` returns when the velocity is zero."""
+    zero = jax.tree_util.tree_map(np.zeros_like, random_params(policy))
+    return np.asarray(jax.jit(policy.infer)(zero, batch, rng)["actions"])
+
+
 def test_scanned_policy_samples_what_the_unrolled_one_samples():
+    """From random parameters (a real init's velocity is 0, so the sampler would return its
+    noise on both sides), the scanned towers and DiT sample the unrolled ones' actions."""
     pu, ps = _pair()
-    params_u = _host(jax.jit(pu.init)(jax.random.PRNGKey(0)))
+    params_u = random_params(pu)
     obs = pu.fake_batch(2, seed=3)
     iu = jax.jit(pu.infer)(params_u, obs, jax.random.PRNGKey(5))
     is_ = jax.jit(ps.infer)(scan.stack_layers(params_u), obs, jax.random.PRNGKey(5))
+    assert np.max(np.abs(np.asarray(iu["actions"]) - _noise(pu, obs, jax.random.PRNGKey(5)))) > 1e-2
     np.testing.assert_allclose(np.asarray(is_["actions"]), np.asarray(iu["actions"]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(is_["attention"]), np.asarray(iu["attention"]), atol=1e-6)
 
@@ -100,8 +118,8 @@ def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
     """The latency knobs (model.scan_unroll, model.dit.scan_unroll, model.euler_unroll) keep the
     scanned parameter layout and the values, and leave no while loop in the sampling program
     (the loop is what keeps XLA's default CUDA-graph capture out); partial unrolling keeps one."""
-    _, ps = _pair()
-    params = jax.jit(ps.init)(jax.random.PRNGKey(0))
+    pu, ps = _pair()
+    params = scan.stack_layers(random_params(pu))  # a real init's velocity is 0: see random_params.py
     obs = ps.fake_batch(2, seed=3)
     knobs = ["model.scan_layers=true", "model.euler_unroll=true"]
     cfg = load_config("tiny", [*knobs, "model.scan_unroll=64", "model.dit.scan_unroll=64"])
@@ -126,6 +144,7 @@ def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
     assert loops(hlo(ps)) == rng_loops + 4  # + the DiT's scan and the Euler loop
     ref = lowered[ps].compile(FAST_CPU_COMPILE)(params, obs, jax.random.PRNGKey(5))
     out = lowered[pr].compile(FAST_CPU_COMPILE)(params, obs, jax.random.PRNGKey(5))
+    assert np.max(np.abs(np.asarray(ref["actions"]) - _noise(pu, obs, jax.random.PRNGKey(5)))) > 1e-2
     np.testing.assert_allclose(np.asarray(out["actions"]), np.asarray(ref["actions"]), atol=1e-5)
     np.testing.assert_allclose(np.asarray(out["attention"]), np.asarray(ref["attention"]), atol=1e-6)
     with pytest.raises(Exception, match="model.dit.scan_unroll must be an integer >= 1"):
