@@ -19,6 +19,8 @@ from mw_jax import training
 from mw_jax.config import load_config
 from mw_jax.policy import MotionWeavePolicy
 
+from random_params import random_params  # noqa: E402
+
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
 RULES = shd.fsdp_rules(min_size=256)  # tiny arrays: shard anything >= 256 elements
 
@@ -104,14 +106,16 @@ MESHES = [(1, 8), (2, 4), (8, 1)]
 
 @pytest.fixture(scope="module")
 def setup():
-    """Init once (1 device); compile the 1x1 reference and the three meshes' steps, 2 at a time."""
+    """State once (1 device, random parameters); compile the 1x1 reference and the three
+    meshes' steps, 2 at a time."""
     cfg = load_config("tiny", ["train.learning_rate=1e-5"])
     policy = MotionWeavePolicy(cfg)
     batch = policy.fake_batch(cfg.train.batch_size, seed=0)
     meshes = {(1, 1): shd.make_mesh(1, 1, jax.devices()[:1])}
     meshes.update({shape: shd.make_mesh(*shape) for shape in MESHES})
     steps = {k: training.make_train_step(policy, cfg, m, RULES, FAST_CPU_COMPILE) for k, m in meshes.items()}
-    state0 = jax.device_get(steps[(1, 1)].init(jax.random.PRNGKey(0)))
+    # random parameters: a real init's zero action_out leaves the DiT's and HRC's gradients at 0
+    state0 = jax.device_get(steps[(1, 1)].init_from_params(random_params(policy), jax.random.PRNGKey(0)))
     lowered = {k: ts.step.lower(jax.device_put(state0, ts.state_shardings), ts.shard(batch))
                for k, ts in steps.items()}
     with concurrent.futures.ThreadPoolExecutor(2) as pool:  # XLA compiles without the GIL
@@ -119,7 +123,8 @@ def setup():
     ts1 = steps[(1, 1)]
     ref_state, ref_metrics = compiled[(1, 1)](jax.device_put(state0, ts1.state_shardings), ts1.shard(batch))
     return dict(cfg=cfg, policy=policy, batch=batch, state0=state0, steps=steps, compiled=compiled,
-                ref_params=jax.device_get(ref_state.params), ref_metrics=jax.device_get(ref_metrics))
+                ref_params=jax.device_get(ref_state.params), ref_metrics=jax.device_get(ref_metrics),
+                ref_mu=jax.device_get(ref_state.opt_state[1][0].mu))
 
 
 def _norm(spec):
@@ -159,11 +164,20 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
         assert all(_norm(x.sharding.spec) == () for x in jax.tree_util.tree_leaves(new_state.params))
     assert _norm(ln.sharding.spec) == ()
 
-    # numerics equal the single-device step
+    # numerics equal the single-device step (relative: grad_norm is ~30 from random parameters)
     metrics = jax.device_get(metrics)
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
-        assert abs(float(metrics[k]) - float(setup["ref_metrics"][k])) <= 1e-5, k
+        ref = float(setup["ref_metrics"][k])
+        assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
     assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
+    # the gradients leaf by leaf: Adam's first moment after one step is (1 - b1) * the clipped
+    # gradient (the parameters above move by ~lr * sign(g), which hides a wrong magnitude)
+    mu = jax.device_get(new_state.opt_state[1][0].mu)
+    for (path, want), got in zip(jax.tree_util.tree_flatten_with_path(setup["ref_mu"])[0],
+                                 jax.tree_util.tree_leaves(mu)):
+        assert np.any(want), f"{shd.path_name(path)}: a zero gradient compares nothing"
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=max(1e-9, 1e-4 * float(np.max(np.abs(want)))),
+                                   err_msg=shd.path_name(path))
     assert int(new_state.step) == 1
 
 
