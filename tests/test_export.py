@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from mw_jax import checkpoint, export
+from mw_jax import checkpoint, envs, export
 from mw_jax.config import load_config, to_dict
 from mw_jax.export import ExportError, LoadedPolicy, load_policy
 from mw_jax.policy import MotionWeavePolicy
@@ -101,10 +101,16 @@ def test_roundtrip_identical_actions(tiny):
     assert not np.array_equal(from_export.act(obs, rng=8)[0], a_ref)
     a_pad, _ = from_export.act_raw(obs["image"][:1], obs["instruction"][:1], obs["proprio"][:1], rng=7, pad_to=2)
     assert a_pad.shape == (1, 4, 4)
+    np.testing.assert_allclose(a_pad[0], a_ref[0], atol=1e-5)  # same noise row, same inputs
     # tasks resolve to their instruction
-    a_task, _ = from_export.act({"image": obs["image"], "proprio": obs["proprio"],
-                                 "task": ["pick-place", "hand-insert"]}, rng=7)
-    assert np.isfinite(a_task).all()
+    tasks = ["pick-place", "hand-insert"]
+    a_task, _ = from_export.act({"image": obs["image"], "proprio": obs["proprio"], "task": tasks}, rng=7)
+    a_instr, _ = from_export.act({"image": obs["image"], "proprio": obs["proprio"],
+                                  "instruction": [envs.instruction(t) for t in tasks]}, rng=7)
+    np.testing.assert_array_equal(a_task, a_instr)
+    # row 0's instruction is _obs()'s; row 1's adds "with the gripper" to it: the text reaches the actions
+    np.testing.assert_allclose(a_task[0], a_ref[0], atol=1e-5)
+    assert not np.allclose(a_task[1], a_ref[1], atol=1e-4)
 
 
 def test_bf16_export_via_cli(tiny, capsys):
