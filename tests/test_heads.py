@@ -153,9 +153,14 @@ def test_flow_matching_targets():
     x, u = interpolate(a, n, jnp.array([1.0, 0.0]))
     np.testing.assert_array_equal(x[0], n[0]); np.testing.assert_array_equal(x[1], a[1])
     np.testing.assert_array_equal(u, n - a)
-    # the true velocity field gives zero loss on a deterministic target
-    loss = flow_matching_loss(lambda x, t: jnp.zeros_like(x), jnp.zeros((2, 4, 3)), jax.random.PRNGKey(0))
-    assert float(loss) > 0.5  # = E[noise^2] ~ 1
+    # one deterministic target a: the true field (x_tau - a) / tau (= noise - a) gives zero loss;
+    # the zero field gives E[(noise - a)^2] = 1 + a^2
+    a = jnp.full((256, 4, 3), 0.5)
+    rng = jax.random.PRNGKey(0)
+    true = flow_matching_loss(lambda x, t: (x - a) / t[:, None, None], a, rng)
+    assert float(true) < 1e-9
+    zero = flow_matching_loss(lambda x, t: jnp.zeros_like(x), a, rng)
+    assert float(zero) == pytest.approx(1.25, abs=0.1)
 
 
 @pytest.mark.parametrize("condition", ["prefix", "add", "cross"])

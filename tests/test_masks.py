@@ -52,6 +52,8 @@ def test_matches_gl_segmentation(task):
           f"pixel agreement {(got == gl).mean():.4f}, {GRID}x{GRID} grid IoU {grid:.4f}, "
           f"arm fraction {got.mean():.3f} vs {gl.mean():.3f}")
     assert grid >= 0.95 and full >= 0.9
+    # the IoUs count two empty masks as agreeing: every frame must show some arm
+    assert gl.any(axis=(1, 2)).all() and got.any(axis=(1, 2)).all()
 
 
 def _assembly_mid_episode():
@@ -133,7 +135,8 @@ def test_scene_is_an_argument_not_a_constant_of_the_jitted_render():
     signature = text[text.index("func.func public @main"):].split("\n", 1)[0]
     arm_tris = "x".join(map(str, r._scene["arm"][0].shape))  # (chunks, chunk, 3, 3), padded
     assert f"tensor<{arm_tris}xf32>" in signature, signature
-    np.testing.assert_array_equal(r.render(r.model.qpos0), r.render(r.model.qpos0))
+    mask = np.asarray(r.render(r.model.qpos0))  # the program with the scene as arguments runs
+    assert 0.0 < mask.mean() < 0.5, mask.mean()  # and sees some arm, not everything
 
 
 def test_arm_bodies_exclude_head():

@@ -62,8 +62,13 @@ def test_optimizer_clips_global_norm_and_decays_matrices_only():
     np.testing.assert_allclose(updates["b"], 0.0)
     big = {"w": jnp.full((2, 2), 100.0), "b": jnp.full((2,), 100.0)}
     assert float(training.global_norm(big)) == pytest.approx(100 * np.sqrt(6), rel=1e-6)
-    clipped, _ = tx.update(big, state, params)  # clip first: Adam sees the gradient / ||g||
+    clipped, new_state = tx.update(big, state, params)  # clip first: Adam sees g * clip / ||g||
     assert np.all(np.isfinite(np.asarray(clipped["w"])))
+    # Adam's update after one step is ~lr * sign(g) either way; its first moment, (1 - b1) * g,
+    # shows what it was given: each entry 100 / (100 sqrt 6), not 100
+    mu = new_state[1][0].mu
+    for leaf in (mu["w"], mu["b"]):
+        np.testing.assert_allclose(leaf, (1 - 0.9) / np.sqrt(6), rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------- refusals

@@ -167,19 +167,30 @@ def test_unknown_key_format(tmp_path, ckpt):
 
 
 def test_pickle_refused_unless_allowed(ckpt, tmp_path):
-    from safetensors.numpy import load_file
+    """A pickled state dict of mixed dtypes (the norms in bfloat16, moved off their init of
+    ones so the rounding shows) loads only with allow_pickle, to exactly the values of the
+    same tensors saved as float32 safetensors."""
+    from safetensors.numpy import load_file, save_file
 
-    src = tmp_path / "pk"
-    src.mkdir()
-    shutil.copy(ckpt / "config.json", src / "config.json")
-    sd = {k: torch.from_numpy(v) for k, v in load_file(str(ckpt / "model.safetensors")).items()}
-    sd = {k: (v.to(torch.bfloat16) if "norm" in k else v) for k, v in sd.items()}  # mixed dtypes
+    rng = np.random.default_rng(0)
+    sd, ref_sd = {}, {}
+    for k, v in load_file(str(ckpt / "model.safetensors")).items():
+        t = torch.from_numpy(v)
+        if "norm" in k:
+            t = (t + torch.from_numpy(0.01 * rng.standard_normal(v.shape).astype(np.float32))).to(torch.bfloat16)
+        sd[k], ref_sd[k] = t, t.float().numpy()
+    src, ref_dir = tmp_path / "pk", tmp_path / "ref"
+    for d in (src, ref_dir):
+        d.mkdir()
+        shutil.copy(ckpt / "config.json", d / "config.json")
     torch.save(sd, src / "pytorch_model.bin")
-    cache = tmp_path / "cache"
-    _expect_error(src, cache, "pickle", "allow_pickle=True", "pytorch_model.bin")
+    save_file(ref_sd, str(ref_dir / "model.safetensors"))
+    _expect_error(src, tmp_path / "cache", "pickle", "allow_pickle=True", "pytorch_model.bin")
     _, p = load_internvl(src, allow_pickle=True, use_cache=False)
-    _, ref = load_internvl(ckpt, use_cache=False)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-2, atol=1e-2), p, ref)
+    _, ref = load_internvl(ref_dir, use_cache=False)
+    jax.tree.map(np.testing.assert_array_equal, p, ref)
+    _, orig = load_internvl(ckpt, use_cache=False)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p), jax.tree.leaves(orig)))
 
 
 @functools.lru_cache(maxsize=None)
