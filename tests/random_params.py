@@ -12,8 +12,9 @@ import numpy as np
 
 
 def random_params(policy, seed=0):
-    """numpy float32 leaves of ``policy.init``'s shapes (no init compile): norm scales near 1,
-    kernels scaled by 1/sqrt(fan-in) so activations stay O(1), everything else 0.02 * N(0, 1)."""
+    """numpy float32 leaves of ``policy.init``'s shapes (no init compile, which costs ~15 s on
+    2 busy cores): norm scales ~ 1 + 0.02 N(0, 1), kernels ~ N(0, 1/fan_in) and embeddings
+    ~ N(0, 1/dim) so activations stay O(1), everything else ~ 0.02 N(0, 1)."""
     abstract = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     rng = np.random.default_rng(seed)
 
@@ -22,8 +23,9 @@ def random_params(policy, seed=0):
         name = str(getattr(path[-1], "key", path[-1]))
         if name == "scale":
             return 1.0 + 0.02 * noise
-        if name == "kernel" and len(x.shape) >= 2:
-            return noise / np.float32(np.sqrt(int(np.prod(x.shape[:-1]))))
+        if name in ("kernel", "embedding") and len(x.shape) >= 2:
+            fan_in = int(np.prod(x.shape[:-1])) if name == "kernel" else x.shape[-1]
+            return noise / np.float32(np.sqrt(fan_in))
         return 0.02 * noise
 
     return jax.tree_util.tree_map_with_path(fill, abstract)

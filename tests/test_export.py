@@ -14,6 +14,8 @@ from mw_jax.config import load_config, to_dict
 from mw_jax.export import ExportError, LoadedPolicy, load_policy
 from mw_jax.policy import MotionWeavePolicy
 
+from random_params import random_params  # noqa: E402
+
 # as mw_jax.datagen writes them: 8 dims (current + previous frame); the tiny model reads 4
 NORM = {"proprio": {"mean": [0.0, 0.6, 0.15, 0.5] * 2, "std": [0.1, 0.1, 0.05, 0.3] * 2,
                     "dims": ["hand_x", "hand_y", "hand_z", "gripper"] * 2}, "count": 10}
@@ -31,30 +33,10 @@ def make_run(run_dir: pathlib.Path, cfg, params, step: int = 3) -> pathlib.Path:
     return run_dir
 
 
-def random_params(cfg, seed: int = 0):
-    """Random parameters of the right shapes without compiling ``init`` (that costs ~15 s on
-    2 busy cores): kernels ~ N(0, 1/fan_in), norm scales ~ 1, everything else ~ N(0, 0.02^2).
-    (A fresh init would not do anyway: its zero-initialised output layers ignore the inputs.)"""
-    abstract = jax.eval_shape(MotionWeavePolicy(cfg).init, jax.random.PRNGKey(0))
-    rng = np.random.default_rng(seed)
-
-    def fill(path, x):
-        name = str(getattr(path[-1], "key", path[-1]))
-        noise = rng.standard_normal(x.shape).astype(np.float32)
-        if name == "scale":
-            return 1.0 + 0.02 * noise
-        if name in ("kernel", "embedding") and len(x.shape) >= 2:
-            fan_in = int(np.prod(x.shape[:-1])) if name == "kernel" else x.shape[-1]
-            return noise / np.sqrt(fan_in)
-        return 0.02 * noise
-
-    return jax.tree_util.tree_map_with_path(fill, abstract)
-
-
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     cfg = load_config("tiny")
-    params = random_params(cfg)
+    params = random_params(MotionWeavePolicy(cfg))
     root = tmp_path_factory.mktemp("export")
     run = make_run(root / "run", cfg, params)
     exp = export.export_checkpoint(run, root / "exp")
