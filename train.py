@@ -284,7 +284,11 @@ def main(argv=None) -> int:
             cfg = apply_overrides(cfg, {"data.tokenizer": str(args.init_from)})
             log.info("tokenizer: %s (from --init-from)", args.init_from)
     policy = MotionWeavePolicy(cfg)
-    mesh = shd.mesh_from_config(cfg.train)
+    try:  # the mesh and the batch against the devices present: the message names the setting
+        mesh = shd.mesh_from_config(cfg.train)
+        shd.check_batch_size(cfg.train.batch_size, mesh)
+    except shd.ShardingError as e:
+        raise UsageError(str(e)) from None
     shard_index, shard_count = shd.host_data_shard()
     log.info("mesh %s on %d devices (%s); host data shard %d/%d", dict(mesh.shape), mesh.size,
              jax.devices()[0].device_kind, shard_index, shard_count)

@@ -108,6 +108,17 @@ def test_refuses_missing_dataset(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
 
 
+def test_refuses_a_mesh_or_batch_the_devices_do_not_fit(tmp_path, capsys):
+    """The suite runs on 8 fake CPU devices: a data axis of 3 does not divide them, and a
+    global batch of 4 cannot be split 8 ways. Refused before the run directory is made."""
+    base = ["--config", "configs/tiny.py", "--workdir", str(tmp_path / "r"), "--fake-data"]
+    err = _main_fails(capsys, [*base, "train.mesh_data=3"])
+    assert "train.mesh_data=3 does not divide the 8 devices" in err
+    err = _main_fails(capsys, [*base, "train.batch_size=4"])
+    assert "train.batch_size must be a multiple of 8" in err
+    assert not (tmp_path / "r").exists()
+
+
 # ----------------------------------------------------------------------------- SIGTERM / SIGINT
 
 
