@@ -28,8 +28,9 @@ Training step (global batch on one device): bf16 autocast, AdamW (lr 1e-5, wd 0,
 on CUDA), grad-norm clip 1.0, activation checkpointing in the vision and decoder layers
 (transformers) and in every DiT block (torch.utils.checkpoint, non-reentrant); loss =
 flow matching (tau in {1..100}/100) + 0.05 * motion KL. Median step time over ``--steps``
-after 3 warm-up steps, each step synchronised; MFU from bench/flops.py (the same formula
-as the mw_jax side). ``--compile`` adds a ``torch.compile`` variant of the loss function
+after 3 warm-up steps, each step synchronised; model FLOPs from bench/flops.py (the same
+formula as the mw_jax side); its own MFU column divides by the card's vendor bf16 peak, where
+bench/train_step.py's divides by the matmul it measures (bench/suite.sh prints both against both). ``--compile`` adds a ``torch.compile`` variant of the loss function
 (forward + AOT backward; optimizer eager); if compiling takes longer than
 ``--compile-budget`` seconds the variant is skipped with a note (results so far are kept).
 
@@ -764,7 +765,7 @@ def format_table(rep) -> str:
              f"CUDA {v.get('cuda')}, python {v['python']}; config {rep['config']}"]
     tr = [r for r in rep["rows"] if r["part"] == "train"]
     if tr:
-        lines += ["", "| peer train | batch | seq (dec/vis) | dtype | step ms (p90) | samples/s | model TFLOP/s | MFU % | peak GiB | first step s | loss |",
+        lines += ["", "| peer train | batch | seq (dec/vis) | dtype | step ms (p90) | samples/s | model TFLOP/s | MFU % vs vendor peak | peak GiB | first step s | loss |",
                   "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in tr:
             lines.append(f"| {r['variant']} | {r['batch']} | {r['seq_len']}/{r['vision_tokens']} | {r['dtype']} | "

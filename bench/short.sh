@@ -117,9 +117,12 @@ parts() {
   date -u +%FT%TZ >> "$S/machine.txt"
   for p in $PARTS; do run_part "$p"; done
 }
+pack() {  # into a side file, then renamed: a call killed mid-write keeps the last whole archive
+  tar czf "$OUT/short.tgz.part" -C "$S" . 2>/dev/null && mv -f "$OUT/short.tgz.part" "$OUT/short.tgz"
+}
 parts & P=$!
-while kill -0 $P 2>/dev/null; do sleep 10; tar czf "$OUT/short.tgz" -C "$S" . 2>/dev/null; done
-tar czf "$OUT/short.tgz" -C "$S" .
+while kill -0 $P 2>/dev/null; do sleep 10; pack; done
+pack
 cat "$S/machine.txt"
 for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue

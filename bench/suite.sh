@@ -5,7 +5,15 @@
 #   -> peer torch.compile train / latency (if time is left)
 # then one combined markdown table (card, versions) printed last.
 #
-#   [OUT=dir] bash bench/suite.sh            # from the repo root; logs + JSON go to $OUT
+#   [OUT=dir] bash bench/suite.sh            # from the repo root
+#
+# Logs and JSON (about 20 files) go to a work directory; with OUT set, $OUT gets them packed as
+# suite.tgz (rewritten every 10 s, renamed into place, so a call cut short keeps what had
+# finished) plus summary.md and status.tsv: a device call returns 8 files at most, and writing
+# the parts' files straight into $OUT lost the tenth session's summary.md and train_step.log.
+# One GPU: CUDA_VISIBLE_DEVICES defaults to 0, since the peer uses one card and every ratio
+# and MFU below divides by one card's rates (on a several-GPU host the mw_jax step would
+# otherwise spread over all of them).
 #
 # Every part runs in its own process under `timeout`; a global deadline (SUITE_BUDGET s,
 # default 520) bounds the whole suite, and each part keeps back the minimum time of the
@@ -21,9 +29,12 @@
 #   SUITE_MASKS_CAP=150     seconds for the masks part
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
 #   SUITE_LAT_ARGS=""                 config overrides for the mw_jax latency (e.g. model.vision.attention_impl=cudnn)
-#   SUITE_JAX_SAMPLERS=hoisted        mw_jax sampler forms (policy_latency.py --sampler; stepwise,hoisted: both)
-#   SUITE_PEER_SAMPLERS=stepwise      peer sampler forms (peer_torch.py --latency-sampler; the paper's
-#                                     stack runs the whole velocity every step; hoisted = mw_jax's form)
+#   SUITE_JAX_SAMPLERS=stepwise,hoisted  mw_jax sampler forms (policy_latency.py --sampler)
+#   SUITE_PEER_SAMPLERS=stepwise,hoisted peer sampler forms (peer_torch.py --latency-sampler): both
+#                                     sides run both forms by default, so each row has a like-for-like
+#                                     partner (stepwise: the whole velocity, conditioning included,
+#                                     every Euler step, as the paper's stack does; hoisted: the DiT's
+#                                     conditioning once for all ten steps, mw_jax's default)
 #   SUITE_PROFILE_STEPS=2   steps traced by jax.profiler after each mw_jax train-step measurement
 #                           (bench/xprof_summary.py prints where the device time goes); 0: none
 #   SUITE_SKIP=""           part names not to run, e.g. "peer_train peer_latency jax_latency" for a
@@ -42,8 +53,20 @@ ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 PY=${PYTHON:-$(command -v python3 || command -v python)}
-OUTDIR=${OUT:-$(mktemp -d /tmp/mw_bench.XXXXXX)}
-mkdir -p "$OUTDIR"
+export CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES:-0}
+OUTDIR=$(mktemp -d /tmp/mw_bench.XXXXXX)  # every part's log and JSON
+RETURN=${OUT:-}                           # what a device call brings back (see the top)
+pack() {
+  [ -n "$RETURN" ] || return 0
+  mkdir -p "$RETURN"
+  tar czf "$RETURN/suite.tgz.part" -C "$OUTDIR" . 2>/dev/null && mv -f "$RETURN/suite.tgz.part" "$RETURN/suite.tgz"
+  for f in summary.md status.tsv; do [ -f "$OUTDIR/$f" ] && cp -f "$OUTDIR/$f" "$RETURN/"; done
+  return 0
+}
+if [ -n "$RETURN" ]; then
+  ( while sleep 10; do pack; done ) & PACKER=$!
+  trap 'kill $PACKER 2>/dev/null; pack' EXIT
+fi
 BUDGET=${SUITE_BUDGET:-520}
 CONFIG=${SUITE_CONFIG:-full}
 REMAT=${SUITE_REMAT:-full,dots}
@@ -129,11 +152,11 @@ run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer
   --steps "$STEPS" --json "$OUTDIR/peer_train.json"
 
 run_part jax_latency 150 "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
-  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-hoisted}" --json "$OUTDIR/jax_latency.json" \
+  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-stepwise,hoisted}" --json "$OUTDIR/jax_latency.json" \
   ${SUITE_LAT_ARGS:-}
 
 run_part peer_latency 75 "$(res masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency --latency-batch "$LAT_BATCH" \
-  --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise}" --json "$OUTDIR/peer_latency.json"
+  --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise,hoisted}" --json "$OUTDIR/peer_latency.json"
 
 if [ -f bench/masks.py ]; then
   # its defaults are its GPU-host command (--rays 64,224 --batch 256,32); EGL for the GL reference
@@ -163,7 +186,7 @@ if [ "$COMPILE" != 0 ]; then
   L=$(left)
   if [ "$COMPILE" = 1 ] || [ "$L" -ge 90 ]; then
     run_part peer_latency_compile $(( L - 15 )) 0 "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency \
-      --latency-batch "$LAT_BATCH" --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise}" \
+      --latency-batch "$LAT_BATCH" --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise,hoisted}" \
       --compile --no-eager --compile-mode reduce-overhead \
       --compile-budget $(( L - 60 > 20 ? L - 60 : 20 )) --json "$OUTDIR/peer_latency_compile.json"
   else
@@ -296,9 +319,14 @@ for name, impl in (("jax_latency", "jax"), ("peer_latency", "torch"), ("peer_lat
             rows.append(f"| latency | {impl} | {name} | | | | | | | | | | | {st(name)} |")
         continue
     for r in d["rows"]:
+        # mw_jax: the sampling program's own memory (XLA's analysis); the device's lifetime peak
+        # also holds the jitted init's float32 temporaries, where the peer resets its peak per row
+        mem, note = r["peak_mem_gib"], st(name)
+        if impl == "jax" and r.get("program_gib") is not None:
+            mem, note = r["program_gib"], note + "; memory: the program's (XLA memory analysis)"
         add("latency obs->chunk", impl, r["variant"], r["batch"], r["dtype"], r["median_ms"], r["p90_ms"],
-            r["batch"] / (r["median_ms"] / 1e3), r["model_tflops"], r["peak_mem_gib"],
-            r.get("compile_s", r.get("first_call_s")), st(name))
+            r["batch"] / (r["median_ms"] / 1e3), r["model_tflops"], mem,
+            r.get("compile_s", r.get("first_call_s")), note)
     for n in d.get("notes", []):
         rows.append(f"| latency | {impl} | note | | | | | | | | | | | {n[:200]} |")
 
@@ -333,4 +361,4 @@ print("| part | impl | variant | batch | dtype | median ms | p90 ms | samples/s 
 print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 print("\n".join(rows))
 PYEOF
-echo "logs and JSON in $OUTDIR; total $(( $(date +%s) - START ))s"
+echo "logs and JSON in $OUTDIR${RETURN:+ (packed into $RETURN/suite.tgz)}; total $(( $(date +%s) - START ))s"

@@ -327,7 +327,8 @@ def print_table(results: list[dict], args) -> None:
         r0 = ok[0]
         print(f"matmul bf16 {r0['matmul_n']}^3: {r0['matmul_flops_per_s'] / 1e12:.1f} TFLOP/s (measured); "
               f"model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP (decoder tokens/sample {r0['decoder_tokens']})")
-    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU", "HFU(XLA)", "peak mem", "init s", "compile s"]
+    # MFU here divides by the matmul measured in this process; peer_torch.py's by the vendor peak
+    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
     rows = []
     errors = []
     for r in results:
