@@ -30,9 +30,10 @@ on CUDA), grad-norm clip 1.0, activation checkpointing in the vision and decoder
 flow matching (tau in {1..100}/100) + 0.05 * motion KL. Median step time over ``--steps``
 after 3 warm-up steps, each step synchronised; model FLOPs from bench/flops.py (the same
 formula as the mw_jax side); its own MFU column divides by the card's vendor bf16 peak, where
-bench/train_step.py's divides by the matmul it measures (bench/suite.sh prints both against both). ``--compile`` adds a ``torch.compile`` variant of the loss function
-(forward + AOT backward; optimizer eager); if compiling takes longer than
-``--compile-budget`` seconds the variant is skipped with a note (results so far are kept).
+bench/train_step.py's divides by the matmul it measures (bench/suite.sh prints both against
+both). ``--compile`` adds a ``torch.compile`` variant of the loss function (forward + AOT
+backward; optimizer eager); if compiling takes longer than ``--compile-budget`` seconds the
+variant is skipped with a note (results so far are kept).
 
 Latency: torch.inference_mode, bf16 weights + autocast, VLM forward once (no KV cache),
 AIMG, HRC, 10 Euler DiT steps; CUDA events; median / p90 over ``--iters`` after warm-up.

@@ -68,6 +68,8 @@ if [ -n "$RETURN" ]; then
   trap 'kill $PACKER 2>/dev/null; pack' EXIT
 fi
 BUDGET=${SUITE_BUDGET:-520}
+JAX_SAMPLERS=${SUITE_JAX_SAMPLERS:-stepwise,hoisted}
+PEER_SAMPLERS=${SUITE_PEER_SAMPLERS:-stepwise,hoisted}
 CONFIG=${SUITE_CONFIG:-full}
 REMAT=${SUITE_REMAT:-full,dots}
 REMAT1=${REMAT%%,*}  # the first policy, for the single-policy fallbacks
@@ -152,11 +154,11 @@ run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer
   --steps "$STEPS" --json "$OUTDIR/peer_train.json"
 
 run_part jax_latency 150 "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
-  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "${SUITE_JAX_SAMPLERS:-stepwise,hoisted}" --json "$OUTDIR/jax_latency.json" \
+  --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "$JAX_SAMPLERS" --json "$OUTDIR/jax_latency.json" \
   ${SUITE_LAT_ARGS:-}
 
 run_part peer_latency 75 "$(res masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency --latency-batch "$LAT_BATCH" \
-  --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise,hoisted}" --json "$OUTDIR/peer_latency.json"
+  --iters "$ITERS" --latency-sampler "$PEER_SAMPLERS" --json "$OUTDIR/peer_latency.json"
 
 if [ -f bench/masks.py ]; then
   # its defaults are its GPU-host command (--rays 64,224 --batch 256,32); EGL for the GL reference
@@ -186,7 +188,7 @@ if [ "$COMPILE" != 0 ]; then
   L=$(left)
   if [ "$COMPILE" = 1 ] || [ "$L" -ge 90 ]; then
     run_part peer_latency_compile $(( L - 15 )) 0 "$PY" bench/peer_torch.py --config "$CONFIG" --mode latency \
-      --latency-batch "$LAT_BATCH" --iters "$ITERS" --latency-sampler "${SUITE_PEER_SAMPLERS:-stepwise,hoisted}" \
+      --latency-batch "$LAT_BATCH" --iters "$ITERS" --latency-sampler "$PEER_SAMPLERS" \
       --compile --no-eager --compile-mode reduce-overhead \
       --compile-budget $(( L - 60 > 20 ? L - 60 : 20 )) --json "$OUTDIR/peer_latency_compile.json"
   else

@@ -79,10 +79,9 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     # float32 sums in another order: each leaf to 1e-4 of its largest entry (1e-7 at least: a
     # leaf whose gradient is 0 in exact arithmetic holds float noise of ~1e-10 on both sides)
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_u)[0], jax.tree_util.tree_leaves(g_s)):
+        assert np.any(a), f"{shd.path_name(path)}: a zero gradient compares nothing"
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=max(1e-7, 1e-4 * float(np.max(np.abs(a)))),
                                    err_msg=shd.path_name(path))
-    dead = [shd.path_name(p) for p, g in jax.tree_util.tree_flatten_with_path(g_u)[0] if not np.any(g)]
-    assert not dead, f"zero gradients compare nothing: {dead[:5]}"
     want = scan.stack_layers(_host(state_u.params))
     got = _host(state_s.params)
     diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), want, got)
@@ -97,7 +96,8 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
 
 def _noise(policy, batch, rng):
     """The sampler's starting noise: what ``infer`` returns when the velocity is zero."""
-    zero = jax.tree_util.tree_map(np.zeros_like, random_params(policy))
+    shapes = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    zero = jax.tree_util.tree_map(lambda x: np.zeros(x.shape, x.dtype), shapes)
     return np.asarray(jax.jit(policy.infer)(zero, batch, rng)["actions"])
 
 
