@@ -143,7 +143,8 @@ if [ -f bench/train_step.py ]; then
              --profile-steps "${SUITE_PROFILE_STEPS:-2}")
   fi
   run_part train_step "${SUITE_TRAIN_CAP:-240}" "$(res peer_train jax_latency peer_latency masks)" "$PY" bench/train_step.py "${TS_ARGS[@]}"
-  if ! grep -q '^BENCH_RESULT ' "$OUTDIR/train_step.log" 2>/dev/null; then  # no policy measured
+  # the fallback stands in for a train_step that ran and measured no policy, not for a skipped one
+  if [[ " ${SUITE_SKIP:-} " != *" train_step "* ]] && ! grep -q '^BENCH_RESULT ' "$OUTDIR/train_step.log" 2>/dev/null; then
     run_part quick_step 180 "$(res peer_train jax_latency peer_latency masks)" "$PY" bench/quick_step.py --remat "$REMAT1" --batch "$SUITE_BATCH" --config "$CONFIG"
   fi
 else
