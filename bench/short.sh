@@ -37,7 +37,8 @@
 #      train.cast_params=bf16_kernels; options_tests: tests/test_remat_attention.py and test_attention_impl.py on the
 #      GPU's jax (its GPU-only cuDNN/Pallas checks cover the tower padding; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
-# Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md);
+# Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
+# docs/PERFORMANCE_LOG.md, ninth session);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
 # No PyTorch peer (its rows are in docs/PERFORMANCE.md from the suite runs). Each part under
 # its own timeout; the logs are packed into $OUT/short.tgz every 10 s, so a lease cut short
