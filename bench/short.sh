@@ -122,7 +122,8 @@ pack() {  # into a side file, then renamed: a call killed mid-write keeps the la
   tar czf "$OUT/short.tgz.part" -C "$S" . 2>/dev/null && mv -f "$OUT/short.tgz.part" "$OUT/short.tgz"
 }
 parts & P=$!
-while kill -0 $P 2>/dev/null; do sleep 10; pack; done
+n=0  # polled every second, packed every 10: the call ends within a second of its last part
+while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
 cat "$S/machine.txt"
 for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do

@@ -64,7 +64,9 @@ pack() {
   return 0
 }
 if [ -n "$RETURN" ]; then
-  ( while sleep 10; do pack; done ) & PACKER=$!
+  # its stdio detached: a sleep left behind when the packer is killed would hold the caller's
+  # pipe open for up to 10 s after the suite ends
+  ( while sleep 10; do pack; done ) </dev/null >/dev/null 2>&1 & PACKER=$!
   trap 'kill $PACKER 2>/dev/null; pack' EXIT
 fi
 BUDGET=${SUITE_BUDGET:-520}

@@ -1,0 +1,68 @@
+"""bench/suite.sh and bench/short.sh as a GPU lease runs them, with every benchmark replaced by a
+stub interpreter that records its command line: which parts run, in what order, and what comes
+back in $OUT (a device call returns at most 8 files from it). The summary step, which the suite
+runs as ``$PYTHON -``, runs in the real interpreter."""
+
+import os
+import pathlib
+import subprocess
+import sys
+import tarfile
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+MAX_RETURNED_FILES = 8  # what one device call brings back from $OUT
+
+
+def _stub(tmp_path):
+    log = tmp_path / "calls.log"
+    stub = tmp_path / "python"
+    stub.write_text("#!/usr/bin/env bash\n"
+                    f'if [ "$1" = "-" ]; then exec "{sys.executable}" "$@"; fi\n'
+                    f'echo "$*" >> "{log}"\n')
+    stub.chmod(0o755)
+    return stub, log
+
+
+def _run(script, tmp_path, **env):
+    stub, log = _stub(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    full_env = dict(os.environ, PYTHON=str(stub), OUT=str(out), **env)
+    r = subprocess.run(["bash", f"bench/{script}"], cwd=REPO, env=full_env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    scripts = [line.split()[0] for line in log.read_text().splitlines()] if log.exists() else []
+    return out, scripts
+
+
+def test_suite_latency_only_call_runs_only_the_latency_parts_and_returns_few_files(tmp_path):
+    # the next lease's "latency beside the peer" call (docs/PERFORMANCE.md, "Where it stands")
+    out, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="train_step peer_train peer_train_compile masks",
+                        SUITE_CUDNN="0", SUITE_COMPILE="0")
+    assert scripts == ["bench/ceilings.py", "bench/policy_latency.py", "bench/peer_torch.py"]
+    # a skipped train_step must not pull in its fallback (a full-size step of up to 180 s)
+    assert "bench/quick_step.py" not in scripts
+    returned = sorted(p.name for p in out.iterdir())
+    assert returned == ["status.tsv", "suite.tgz", "summary.md"] and len(returned) <= MAX_RETURNED_FILES
+    with tarfile.open(out / "suite.tgz") as tar:
+        names = {pathlib.PurePath(n).name for n in tar.getnames()}
+    assert {"ceilings.log", "jax_latency.log", "peer_latency.log", "status.tsv", "summary.md"} <= names
+    status = dict(line.split("\t")[:2] for line in (out / "status.tsv").read_text().splitlines())
+    assert status["train_step"] == "skipped" and status["masks"] == "skipped"
+    assert status["jax_latency"] == "0"
+
+
+def test_suite_falls_back_to_quick_step_when_the_train_step_measured_nothing(tmp_path):
+    # the stub prints no BENCH_RESULT line, as a train_step.py that failed in every child would
+    _, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+                      SUITE_CUDNN="0", SUITE_COMPILE="0")
+    assert scripts == ["bench/ceilings.py", "bench/train_step.py", "bench/quick_step.py"]
+
+
+def test_short_runs_its_parts_in_the_order_named(tmp_path):
+    out, scripts = _run("short.sh", tmp_path, SHORT_PARTS="options_step latency")
+    assert scripts == ["bench/train_step.py", "bench/policy_latency.py"]
+    assert sorted(p.name for p in out.iterdir()) == ["short.tgz"]
+    with tarfile.open(out / "short.tgz") as tar:
+        names = {pathlib.PurePath(n).name for n in tar.getnames()}
+    assert {"machine.txt", "train_step_options.log", "latency_cudnn.log"} <= names
