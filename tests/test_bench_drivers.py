@@ -39,11 +39,11 @@ def test_suite_latency_only_call_runs_only_the_latency_parts_and_returns_few_fil
     # the next lease's "latency beside the peer" call (docs/PERFORMANCE.md, "Where it stands")
     out, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="train_step peer_train peer_train_compile masks",
                         SUITE_CUDNN="0", SUITE_COMPILE="0")
+    # and no bench/quick_step.py: a skipped train_step must not pull in its fallback (a full-size
+    # step of up to 180 s)
     assert scripts == ["bench/ceilings.py", "bench/policy_latency.py", "bench/peer_torch.py"]
-    # a skipped train_step must not pull in its fallback (a full-size step of up to 180 s)
-    assert "bench/quick_step.py" not in scripts
     returned = sorted(p.name for p in out.iterdir())
-    assert returned == ["status.tsv", "suite.tgz", "summary.md"] and len(returned) <= MAX_RETURNED_FILES
+    assert returned == ["status.tsv", "suite.tgz", "summary.md"]  # well under MAX_RETURNED_FILES
     with tarfile.open(out / "suite.tgz") as tar:
         names = {pathlib.PurePath(n).name for n in tar.getnames()}
     assert {"ceilings.log", "jax_latency.log", "peer_latency.log", "status.tsv", "summary.md"} <= names
