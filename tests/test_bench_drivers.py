@@ -10,7 +10,6 @@ import sys
 import tarfile
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
-MAX_RETURNED_FILES = 8  # what one device call brings back from $OUT
 
 
 def _stub(tmp_path):
@@ -43,7 +42,7 @@ def test_suite_latency_only_call_runs_only_the_latency_parts_and_returns_few_fil
     # step of up to 180 s)
     assert scripts == ["bench/ceilings.py", "bench/policy_latency.py", "bench/peer_torch.py"]
     returned = sorted(p.name for p in out.iterdir())
-    assert returned == ["status.tsv", "suite.tgz", "summary.md"]  # well under MAX_RETURNED_FILES
+    assert returned == ["status.tsv", "suite.tgz", "summary.md"]  # a device call returns 8 at most
     with tarfile.open(out / "suite.tgz") as tar:
         names = {pathlib.PurePath(n).name for n in tar.getnames()}
     assert {"ceilings.log", "jax_latency.log", "peer_latency.log", "status.tsv", "summary.md"} <= names
