@@ -90,10 +90,11 @@ fi
 
 # minimum seconds of the essential parts, kept back by the parts before them (see res)
 declare -A MIN_S=([train_step]=120 [peer_train]=60 [jax_latency]=90 [peer_latency]=45 [masks]=40)
+skipped() { [[ " ${SUITE_SKIP:-} " == *" $1 "* ]]; }  # skipped PART: is it in SUITE_SKIP?
 # res PART... -> the summed minimum times of those parts that SUITE_SKIP does not skip
 res() {
   local t=0 p
-  for p in "$@"; do [[ " ${SUITE_SKIP:-} " == *" $p "* ]] || t=$(( t + ${MIN_S[$p]:-0} )); done
+  for p in "$@"; do skipped "$p" || t=$(( t + ${MIN_S[$p]:-0} )); done
   echo $t
 }
 
@@ -102,7 +103,7 @@ left() { echo $(( BUDGET - ($(date +%s) - START) )); }
 # run_part NAME CAP RESERVE CMD...   (RESERVE: seconds kept back for the parts after this one)
 run_part() {
   local name=$1 cap=$2 reserve=$3; shift 3
-  if [[ " ${SUITE_SKIP:-} " == *" $name "* ]]; then
+  if skipped "$name"; then
     printf '%s\tskipped\t0\tSUITE_SKIP\n' "$name" >> "$STATUS"
     echo "=== $name: skipped (SUITE_SKIP)"
     return 0
@@ -146,7 +147,7 @@ if [ -f bench/train_step.py ]; then
   fi
   run_part train_step "${SUITE_TRAIN_CAP:-240}" "$(res peer_train jax_latency peer_latency masks)" "$PY" bench/train_step.py "${TS_ARGS[@]}"
   # the fallback stands in for a train_step that ran and measured no policy, not for a skipped one
-  if [[ " ${SUITE_SKIP:-} " != *" train_step "* ]] && ! grep -q '^BENCH_RESULT ' "$OUTDIR/train_step.log" 2>/dev/null; then
+  if ! skipped train_step && ! grep -q '^BENCH_RESULT ' "$OUTDIR/train_step.log" 2>/dev/null; then
     run_part quick_step 180 "$(res peer_train jax_latency peer_latency masks)" "$PY" bench/quick_step.py --remat "$REMAT1" --batch "$SUITE_BATCH" --config "$CONFIG"
   fi
 else
