@@ -33,7 +33,10 @@
 #      against remat=dots in the same call. options_step: --remat
 #      dots,dots+decoder=none,dots_attn,dots_attn+decoder=none (the thirteenth session's tower mix:
 #      the decoder's activations kept; SHORT_OPTIONS_REMAT sets the list; four children of ~75 s,
-#      cuDNN ViT attention); options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
+#      cuDNN ViT attention). On a card of 120 GB or more (an H200) the list is
+#      dots,none,dots+decoder=none,dots+vision=none instead: by XLA's CPU estimate scaled as the
+#      H100 dots step measured (0.53x), no remat needs ~76 GiB of buffers and the ViT kept ~60,
+#      plus the 22.3 GiB of parameters and moments, too much for 80 GB and not for 141; options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
 #      train.cast_params=bf16_kernels; options_tests: tests/test_remat_attention.py and test_attention_impl.py on the
 #      GPU's jax (its GPU-only cuDNN/Pallas checks cover the tower padding; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
@@ -65,11 +68,21 @@ part() {  # part NAME TIMEOUT CMD...: run, log to $S/NAME.log, record rc and sec
   timeout -k 10 "$t" "$@" > "$S/$name.log" 2>&1
   echo "$name rc=$? $(( $(date +%s) - t0 ))s" >> "$S/machine.txt"
 }
+options_remat() {  # options_step's --remat list: SHORT_OPTIONS_REMAT, else by the card's memory
+  if [ -n "${SHORT_OPTIONS_REMAT:-}" ]; then echo "$SHORT_OPTIONS_REMAT"; return; fi
+  local mib
+  mib=$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits 2>/dev/null | head -n 1)
+  if [ "${mib:-0}" -ge 120000 ] 2>/dev/null; then  # an H200 (141 GB): no remat fits there
+    echo "dots,none,dots+decoder=none,dots+vision=none"
+  else
+    echo "dots,dots+decoder=none,dots_attn,dots_attn+decoder=none"
+  fi
+}
 run_part() {  # one part by name (the parts are run in the order SHORT_PARTS gives them)
   case $1 in
     options_step)
       part train_step_options 340 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat "${SHORT_OPTIONS_REMAT:-dots,dots+decoder=none,dots_attn,dots_attn+decoder=none}" \
+        --remat "$(options_remat)" \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn ;;
     options_cast)
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \

@@ -65,3 +65,36 @@ def test_short_runs_its_parts_in_the_order_named(tmp_path):
     with tarfile.open(out / "short.tgz") as tar:
         names = {pathlib.PurePath(n).name for n in tar.getnames()}
     assert {"machine.txt", "train_step_options.log", "latency_cudnn.log"} <= names
+
+
+def _fake_nvidia_smi(tmp_path, mib):
+    """An nvidia-smi on PATH that reports one card of ``mib`` MiB, as the query asks for it."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    smi = bin_dir / "nvidia-smi"
+    smi.write_text("#!/usr/bin/env bash\n"
+                   f'case "$*" in *nounits*) echo {mib} ;; *) echo "FAKE GPU, 0.0, {mib} MiB" ;; esac\n')
+    smi.chmod(0o755)
+    return f"{bin_dir}:{os.environ['PATH']}"
+
+
+def _options_remat(tmp_path, **env):
+    _run("short.sh", tmp_path, SHORT_PARTS="options_step", **env)
+    (line,) = (tmp_path / "calls.log").read_text().splitlines()
+    args = line.split()
+    return args[args.index("--remat") + 1]
+
+
+def test_short_options_step_keeps_activations_only_on_a_card_that_holds_them(tmp_path):
+    # 80 GB (an H100): no policy that keeps the ViT's activations, nor remat "none"
+    (tmp_path / "h100").mkdir()
+    h100 = _options_remat(tmp_path / "h100", PATH=_fake_nvidia_smi(tmp_path / "h100", 81559))
+    assert h100.split(",") == ["dots", "dots+decoder=none", "dots_attn", "dots_attn+decoder=none"]
+    # 141 GB (an H200): dots first, as the baseline, then no remat and each tower kept alone
+    (tmp_path / "h200").mkdir()
+    h200 = _options_remat(tmp_path / "h200", PATH=_fake_nvidia_smi(tmp_path / "h200", 143771))
+    assert h200.split(",") == ["dots", "none", "dots+decoder=none", "dots+vision=none"]
+    # SHORT_OPTIONS_REMAT wins over the card
+    (tmp_path / "set").mkdir()
+    assert _options_remat(tmp_path / "set", PATH=_fake_nvidia_smi(tmp_path / "set", 143771),
+                          SHORT_OPTIONS_REMAT="dots,full") == "dots,full"
