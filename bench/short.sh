@@ -36,10 +36,18 @@
 #      cuDNN ViT attention). On a card of 120 GB or more (an H200) the list is
 #      dots,none,dots+decoder=none,dots+vision=none instead: by XLA's CPU estimate scaled as the
 #      H100 dots step measured (0.53x), no remat needs ~76 GiB of buffers and the ViT kept ~60,
-#      plus the 22.3 GiB of parameters and moments, too much for 80 GB and not for 141; options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
-#      train.cast_params=bf16_kernels; options_tests: tests/test_remat_attention.py and test_attention_impl.py on the
-#      GPU's jax (its GPU-only cuDNN/Pallas checks cover the tower padding; the fused-kernel
+#      plus the 22.3 GiB of parameters and moments, too much for 80 GB and not for 141.
+#      options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
+#      train.cast_params=bf16_kernels. options_tests: tests/test_remat_attention.py,
+#      test_attention_impl.py and test_decoder_attention.py on the GPU's jax (their GPU-only
+#      cuDNN/Pallas checks cover the tower padding and the decoder's packed rows; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
+#   0b. decoder_cudnn: the train step (remat=dots, 2-step profile) and policy latency with the
+#      decoder's attention through cuDNN's fused causal kernel as well as the ViT's
+#      (model.decoder.attention_impl=cudnn, seventeenth session: the rows are packed so that
+#      is_causal is the mask). The step's baseline is the cudnn part, so run
+#      SHORT_PARTS="decoder_cudnn cudnn" (~400 s); the latency rows' is the latency part's
+#      hoisted rows on the same machine. Not in the default parts
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
 # docs/PERFORMANCE_LOG.md, ninth session);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
@@ -88,7 +96,15 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels ;;
     options_tests)
-      part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py ;;
+      part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py \
+        tests/test_decoder_attention.py ;;
+    decoder_cudnn)
+      part train_step_decoder_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn \
+        model.decoder.attention_impl=cudnn
+      part latency_decoder_cudnn 110 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
+        --iters 30 --param-dtype bfloat16 --json "$S/latency_decoder_cudnn.json" model.vision.attention_impl=cudnn \
+        model.decoder.attention_impl=cudnn ;;
     masks)
       part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-} ;;
     cudnn)
@@ -139,7 +155,7 @@ n=0  # polled every second, packed every 10: the call ends within a second of it
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
 cat "$S/machine.txt"
-for f in train_step_options train_step_options_cast test_remat_attention masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
+for f in train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done

@@ -109,6 +109,12 @@ class DecoderConfig:
     tie_word_embeddings: bool = False
     # The policy never reads logits; the head is kept for parity tests and export.
     with_lm_head: bool = True
+    # None: the masked attention (causal & valid keys, one (B, 1, L, L) mask, JAX's default
+    # kernel). "xla" or "cudnn": each row is packed (valid tokens first, in order) so that a
+    # plain causal mask is the same mask, and jax.nn.dot_product_attention gets is_causal with
+    # that implementation; "cudnn" is the fused flash kernel (bf16/fp16 compute only). The
+    # outputs at valid positions are the same; not a checkpoint property.
+    attention_impl: str | None = None
     # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
     remat: str = "inherit"
 
@@ -326,6 +332,10 @@ def validate(cfg: Config) -> None:
                           f"got {m.vision.attention_impl!r}")
     if m.vision.attention_impl == "cudnn" and m.dtype == "float32":
         raise ConfigError("model.vision.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
+    if m.decoder.attention_impl not in (None, "xla", "cudnn"):
+        raise ConfigError(f"model.decoder.attention_impl must be none, 'xla' or 'cudnn', got {m.decoder.attention_impl!r}")
+    if m.decoder.attention_impl == "cudnn" and m.dtype == "float32":
+        raise ConfigError("model.decoder.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
     if m.vision.image_size % m.vision.patch_size:
         raise ConfigError("model.vision.image_size must be a multiple of model.vision.patch_size")
     if (m.vision.grid * m.projector.downsample_ratio) % 1:

@@ -53,7 +53,11 @@ def apply_rope(x, cos, sin):
 
 
 class Qwen2Attention(nn.Module):
-    """x (B, L, D), mask (B, 1, L, L) bool, cos/sin (B, L, hd) -> (B, L, D)."""
+    """x (B, L, D), mask (B, 1, L, L) bool or None, cos/sin (B, L, hd) -> (B, L, D).
+
+    ``mask=None``: the rows are packed (Qwen2Decoder, ``cfg.attention_impl`` set), so the
+    attention is plain causal, through ``jax.nn.dot_product_attention(is_causal=True,
+    implementation=cfg.attention_impl)``."""
 
     cfg: DecoderConfig
     dtype: Any = jnp.float32
@@ -67,7 +71,13 @@ class Qwen2Attention(nn.Module):
         k = dense(c.num_kv_heads * hd, self.dtype, "k_proj")(x).reshape(b, l, c.num_kv_heads, hd)
         v = dense(c.num_kv_heads * hd, self.dtype, "v_proj")(x).reshape(b, l, c.num_kv_heads, hd)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
-        o = name_attention_out(jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd ** -0.5))
+        if mask is None:
+            o = jax.nn.dot_product_attention(q, k, v, scale=hd ** -0.5, is_causal=True,
+                                             implementation=c.attention_impl)
+        else:
+            o = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd ** -0.5)
+        if c.attention_impl != "cudnn":  # the fused kernel's residuals are saved by primitive
+            o = name_attention_out(o)  # (mw_jax.vision.fused_attention_saveable), not by name
         return dense(c.hidden_size, self.dtype, "o_proj", use_bias=False)(o.reshape(b, l, -1))
 
 
@@ -140,19 +150,37 @@ class Qwen2Decoder(nn.Module):
         """
         b, l, _ = inputs_embeds.shape
         attention_mask = attention_mask.astype(bool)
-        causal = jnp.tril(jnp.ones((l, l), dtype=bool))
-        # Keys: valid positions only. A padded query also sees itself, so no row is fully
-        # masked (a fully masked row can give NaN in fused kernels); valid rows are unchanged.
-        keys = attention_mask[:, None, :] | jnp.eye(l, dtype=bool)[None]
-        mask = (causal[None] & keys)[:, None]  # (B, 1, L, L)
-        cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
         x = inputs_embeds.astype(self.dtype)
+        packed = self.cfg.attention_impl is not None
+        if packed:
+            # Valid tokens first, in their order, pads after them: a valid query's causal keys
+            # are then exactly the valid keys at or before it, so is_causal is the mask below
+            # (a pad query sees the valid tokens and the pads before it: finite, meaningless).
+            order = jnp.argsort(~attention_mask, axis=1, stable=True)  # (B, L)
+            x = jnp.take_along_axis(x, order[..., None], axis=1)
+            position_ids = jnp.take_along_axis(position_ids, order, axis=1)
+            mask = None
+            if l % 2:
+                # cuDNN's fused attention cannot train on an odd length (mw_jax.vision.
+                # self_attention); a row appended at the end is a key no earlier query sees
+                # (done for "xla" too, so the CPU tests run this path)
+                x = jnp.pad(x, ((0, 0), (0, 1), (0, 0)))
+                position_ids = jnp.pad(position_ids, ((0, 0), (0, 1)))
+        else:
+            causal = jnp.tril(jnp.ones((l, l), dtype=bool))
+            # Keys: valid positions only. A padded query also sees itself, so no row is fully
+            # masked (a fully masked row can give NaN in fused kernels); valid rows are unchanged.
+            keys = attention_mask[:, None, :] | jnp.eye(l, dtype=bool)[None]
+            mask = (causal[None] & keys)[:, None]  # (B, 1, L, L)
+        cos, sin = rope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.dtype)
         if self.scan:
             x, _ = self.layers(x, mask, cos, sin)
         else:
             for layer in self.layers:
                 x = constrain(layer(x, mask, cos, sin), ("batch", "seq", "embed"))
         x = self.norm(x)
+        if packed:  # back to the caller's order (and without an appended row)
+            x = jnp.take_along_axis(x[:, :l], jnp.argsort(order, axis=1)[..., None], axis=1)
         if self.is_initializing():  # create every param when initialised through __call__ alone
             self.embed_tokens(jnp.zeros((1, 1), jnp.int32))
             if self.cfg.with_lm_head and not self.cfg.tie_word_embeddings:

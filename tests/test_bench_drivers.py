@@ -98,3 +98,13 @@ def test_short_options_step_keeps_activations_only_on_a_card_that_holds_them(tmp
     (tmp_path / "set").mkdir()
     assert _options_remat(tmp_path / "set", PATH=_fake_nvidia_smi(tmp_path / "set", 143771),
                           SHORT_OPTIONS_REMAT="dots,full") == "dots,full"
+
+
+def test_short_decoder_cudnn_sets_both_attentions_and_runs_before_its_baseline(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="decoder_cudnn cudnn")
+    assert scripts == ["bench/train_step.py", "bench/policy_latency.py", "bench/train_step.py"]
+    calls = (tmp_path / "calls.log").read_text().splitlines()
+    for line in calls[:2]:
+        assert "model.decoder.attention_impl=cudnn" in line.split()
+        assert "model.vision.attention_impl=cudnn" in line.split()
+    assert "model.decoder.attention_impl=cudnn" not in calls[2]  # the baseline

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -227,6 +229,13 @@ def test_parity_with_transformers(tmp_path, qk_norm, tie):
         idx = np.nonzero(tok[i] == 4)[0]
         assert np.abs(np.asarray(out["V"][i]) - ref_h[i, idx]).max() <= 1e-5
     np.testing.assert_allclose(np.asarray(out["V_proj"]), ref_proj, atol=1e-5)
+    if qk_norm and not tie:  # the packed causal decoder (model.decoder.attention_impl) too
+        m_pk = dataclasses.replace(m, decoder=dataclasses.replace(m.decoder, attention_impl="xla"))
+        vlm_pk = VLM(m_pk, 4)
+        fn_pk = jax.jit(lambda v, *a: vlm_pk.apply(v, *a, method=_all_outputs))
+        _, _, logits_pk, h_pk, _ = fn_pk(variables, jnp.asarray(px.transpose(0, 2, 3, 1)), tok, mask)
+        assert np.abs(np.asarray(h_pk)[mask] - ref_h[mask]).max() <= 1e-5
+        assert np.abs(np.asarray(logits_pk)[mask] - ref_logits[mask]).max() <= 1e-5
 
 
 def test_decoder_init_through_call_creates_all_params():
@@ -234,8 +243,6 @@ def test_decoder_init_through_call_creates_all_params():
 
     d = load_config("tiny").model.decoder
     for tie, head in ((True, False), (False, True)):
-        import dataclasses
-
         dec = Qwen2Decoder(dataclasses.replace(d, tie_word_embeddings=tie, with_lm_head=head))
         shapes = jax.eval_shape(dec.init, jax.random.PRNGKey(0), jnp.zeros((1, 3, d.hidden_size)),
                                 jnp.ones((1, 3), bool), jnp.arange(3)[None])["params"]
