@@ -17,6 +17,12 @@ Parameter tree (names follow transformers):
   o_proj (Hq*hd, D)}, layers_<i>/mlp/{gate_proj, up_proj (D, F), down_proj (F, D)}.
 With ``scan=True`` (``model.scan_layers``) the blocks run under ``nn.scan`` and their
 params are one ``layers/...`` subtree with a leading layer axis (mw_jax/scan.py converts).
+
+Attention: by default one (B, 1, L, L) mask (causal and valid keys) for JAX's default kernel.
+With ``cfg.attention_impl`` ("xla" or "cudnn") each row is packed first (valid tokens first,
+in their order; an odd length gets one row appended), the attention is plain causal through
+that implementation, and the outputs are put back in the caller's order: the same values at
+valid positions (tests/test_decoder_attention.py).
 """
 
 from __future__ import annotations
