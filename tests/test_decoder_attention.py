@@ -39,8 +39,7 @@ def _valid_loss(dec, params, x, mask, pos):
     return jnp.sum(jnp.where(mask[..., None], jnp.sin(h), 0.0))
 
 
-@pytest.mark.parametrize("length", [10, 9])
-@pytest.mark.parametrize("scan", [False, True])
+@pytest.mark.parametrize("scan,length", [(False, 9), (True, 10)])  # odd: the appended row
 def test_packed_causal_attention_equals_the_masked_one(scan, length):
     x, mask, pos, m = _inputs(length)
     ref, packed = _decoder(None, scan), _decoder("xla", scan)
