@@ -86,6 +86,11 @@ options_remat() {  # options_step's --remat list: SHORT_OPTIONS_REMAT, else by t
     echo "dots,dots+decoder=none,dots_attn,dots_attn+decoder=none"
   fi
 }
+profiled_step() {  # profiled_step NAME OVERRIDE...: the train step, remat=dots, with a 2-step profile
+  local name=$1; shift
+  part "$name" 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
+    --batch "$B" --steps 10 --profile-steps 2 --timeout 145 "$@"
+}
 run_part() {  # one part by name (the parts are run in the order SHORT_PARTS gives them)
   case $1 in
     options_step)
@@ -99,20 +104,16 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py \
         tests/test_decoder_attention.py ;;
     decoder_cudnn)
-      part train_step_decoder_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn \
-        model.decoder.attention_impl=cudnn
+      profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn
       part latency_decoder_cudnn 110 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --json "$S/latency_decoder_cudnn.json" model.vision.attention_impl=cudnn \
         model.decoder.attention_impl=cudnn ;;
     masks)
       part masks 140 "$PY" bench/masks.py ${SHORT_MASKS_ARGS:-} ;;
     cudnn)
-      part train_step_cudnn 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=cudnn ;;
+      profiled_step train_step_cudnn model.vision.attention_impl=cudnn ;;
     pallas)
-      part train_step_pallas 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 model.vision.attention_impl=pallas ;;
+      profiled_step train_step_pallas model.vision.attention_impl=pallas ;;
     graphs)
       XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
         part latency_graphs 100 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
@@ -132,8 +133,7 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         --json "$S/latency_unrolled_all.json" model.vision.attention_impl=cudnn model.euler_unroll=true \
         model.dit.scan_unroll=12 model.scan_unroll=28 ;;
     step)
-      part train_step 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots \
-        --batch "$B" --steps 10 --profile-steps 2 --timeout 145 ;;
+      profiled_step train_step ;;
     latency)
       part latency_cudnn 240 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
         --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn ;;

@@ -327,15 +327,14 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.dit.condition must be prefix, add or cross, got {m.dit.condition!r}")
     if m.dit.condition == "add" and m.aimg.num_queries != m.action_horizon:
         raise ConfigError("model.dit.condition='add' needs model.aimg.num_queries == model.action_horizon")
-    if m.vision.attention_impl not in (None, "xla", "cudnn", "pallas"):
-        raise ConfigError("model.vision.attention_impl must be none, 'xla', 'cudnn' or 'pallas', "
-                          f"got {m.vision.attention_impl!r}")
-    if m.vision.attention_impl == "cudnn" and m.dtype == "float32":
-        raise ConfigError("model.vision.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
-    if m.decoder.attention_impl not in (None, "xla", "cudnn"):
-        raise ConfigError(f"model.decoder.attention_impl must be none, 'xla' or 'cudnn', got {m.decoder.attention_impl!r}")
-    if m.decoder.attention_impl == "cudnn" and m.dtype == "float32":
-        raise ConfigError("model.decoder.attention_impl='cudnn' needs model.dtype bfloat16 or float16 (cuDNN's fused attention)")
+    for tower, impls in (("vision", ("xla", "cudnn", "pallas")), ("decoder", ("xla", "cudnn"))):
+        impl = getattr(m, tower).attention_impl
+        if impl is not None and impl not in impls:
+            names = ", ".join(repr(i) for i in impls[:-1]) + f" or {impls[-1]!r}"
+            raise ConfigError(f"model.{tower}.attention_impl must be none, {names}, got {impl!r}")
+        if impl == "cudnn" and m.dtype == "float32":
+            raise ConfigError(f"model.{tower}.attention_impl='cudnn' needs model.dtype bfloat16 or float16 "
+                              "(cuDNN's fused attention)")
     if m.vision.image_size % m.vision.patch_size:
         raise ConfigError("model.vision.image_size must be a multiple of model.vision.patch_size")
     if (m.vision.grid * m.projector.downsample_ratio) % 1:
