@@ -432,8 +432,10 @@ def _pad_chunks(tris: np.ndarray, elem: np.ndarray, chunk: int):
 # "input_reduce_fusion"; > 150 s at 64 rays x batch 256, precomputed or fused terms, H100,
 # 2026-12-16); off, it compiled in 2.7 s and rendered 1449 masks/s
 # (bench/mask_compile_sweep.sh, docs/DATA.md). The option exists on every backend; only the GPU
-# one autotunes.
-RENDER_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
+# one autotunes. LLVM's level is pinned to XLA's default (3): the render and the kinematics are
+# execution-bound, and a process-wide --xla_backend_optimization_level=0 (the test suite's, to
+# compile tiny models faster) made the MJX kinematics test 4.5x slower on CPU.
+RENDER_COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0, "xla_backend_optimization_level": 3}
 
 
 class ArmMaskRenderer:
@@ -461,9 +463,10 @@ class ArmMaskRenderer:
       precompute_triangles: compute every triangle's ray-independent terms before the
         chunk scan instead of inside it (default: on for accelerators, off on CPU; see
         ``nearest`` below). The masks are the same either way.
-      compiler_options: XLA options for the jitted batch render (default
+      compiler_options: XLA options for the jitted batch render and kinematics (default
         :data:`RENDER_COMPILER_OPTIONS`: GPU autotuning off, without which the H100 spent
-        minutes compiling it); ``{}`` compiles with XLA's defaults.
+        minutes compiling it, and LLVM at its default level whatever XLA_FLAGS say);
+        ``{}`` compiles with the process's XLA settings.
     """
 
     def __init__(self, model, camera: str = "corner4", resolution: int = 64, batch_size: int = 32,
@@ -625,8 +628,8 @@ class ArmMaskRenderer:
                 mask = mask[::-1, ::-1]
             return mask
 
-        self._kin = jax.jit(jax.vmap(kin))
         self.compiler_options = dict(RENDER_COMPILER_OPTIONS if compiler_options is None else compiler_options)
+        self._kin = jax.jit(jax.vmap(kin), compiler_options=self.compiler_options)
         self._render_batch = jax.jit(jax.vmap(one_frame, in_axes=(0, 0, 0, 0, 0, 0, None, None)),
                                      compiler_options=self.compiler_options)
         self._jnp = jnp

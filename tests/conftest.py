@@ -16,6 +16,13 @@ _FLAG = "--xla_force_host_platform_device_count=8"
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
+# LLVM at -O0 for every program the tests compile: the suite's time goes mostly to compiling tiny
+# models that then run a step or a few, and at -O0 the whole suite took ~50 s less on 2 cores
+# (2026-12-17). The mask renderer pins its own level (masks.RENDER_COMPILER_OPTIONS), so its
+# execution-bound ray casts keep their speed. A level the caller set wins.
+if "--xla_backend_optimization_level" not in os.environ["XLA_FLAGS"]:
+    os.environ["XLA_FLAGS"] += " --xla_backend_optimization_level=0"
+
 # One persistent XLA cache for the whole session, fresh each run: many tests (and the train.py,
 # evaluate.py and export subprocesses they start) compile the same tiny programs -- the init,
 # the train step -- from new Python objects, which jit's in-memory cache cannot share.
