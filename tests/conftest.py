@@ -1,14 +1,16 @@
-"""Test setup shared by every test file: 8 fake CPU devices and the repo root on sys.path.
+"""Test setup shared by every test file: 8 fake CPU devices, XLA flags that compile fast, a
+persistent compilation cache and the repo root on sys.path.
 
 XLA reads XLA_FLAGS when the backend starts, so this must run before anything imports
 jax; pytest imports conftest.py before the test modules. Subprocesses started by tests
-inherit the flag through os.environ.
+inherit the flags through os.environ.
 """
 
 import atexit
 import os
 import pathlib
 import shutil
+import subprocess
 import sys
 import tempfile
 
@@ -16,12 +18,32 @@ _FLAG = "--xla_force_host_platform_device_count=8"
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 
-# LLVM at -O0 for every program the tests compile: the suite's time goes mostly to compiling tiny
-# models that then run a step or a few, and at -O0 the whole suite took ~50 s less on 2 cores
-# (2026-12-17). The mask renderer pins its own level (masks.RENDER_COMPILER_OPTIONS), so its
-# execution-bound ray casts keep their speed. A level the caller set wins.
-if "--xla_backend_optimization_level" not in os.environ["XLA_FLAGS"]:
-    os.environ["XLA_FLAGS"] += " --xla_backend_optimization_level=0"
+# Compile-time settings for every program the tests compile: the suite's time goes mostly to
+# compiling tiny models that then run a step or a few. On 2 cores (2026-12-17) the whole suite
+# took 662 s with XLA's defaults, 560 s with LLVM at -O0, and 468 s with XLA's older CPU loop
+# emitters as well (the fusion emitters compiled the tiny train step in 5.1 s, the older ones in
+# 2.4 s). The mask renderer pins LLVM's level (masks.RENDER_COMPILER_OPTIONS), so its
+# execution-bound ray casts keep their speed. A setting the caller gave wins.
+_COMPILE_FLAGS = {"--xla_backend_optimization_level": "0", "--xla_cpu_use_fusion_emitters": "false"}
+
+
+def _xla_accepts(flag: str) -> bool:
+    """Whether this jaxlib knows ``flag``: XLA aborts the process on an unknown flag, and the
+    emitter switch may go when the older emitters do, so a short subprocess asks first."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flag)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0)"], env=env,
+                           capture_output=True, timeout=120)
+    return probe.returncode == 0
+
+
+for _name, _value in _COMPILE_FLAGS.items():
+    if _name not in os.environ["XLA_FLAGS"]:
+        _flag = f"{_name}={_value}"
+        if _name == "--xla_backend_optimization_level" or _xla_accepts(_flag):
+            os.environ["XLA_FLAGS"] += " " + _flag
+        else:
+            print(f"conftest: this jaxlib does not know {_flag}; compiling without it", file=sys.stderr)
 
 # One persistent XLA cache for the whole session, fresh each run: many tests (and the train.py,
 # evaluate.py and export subprocesses they start) compile the same tiny programs -- the init,
