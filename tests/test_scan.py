@@ -11,6 +11,7 @@ from mw_jax import sharding as shd
 from mw_jax.config import load_config
 from mw_jax.policy import MotionWeavePolicy
 
+from adam_gradients import assert_same_gradients, first_moment  # noqa: E402
 from random_params import random_params  # noqa: E402
 
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
@@ -71,16 +72,8 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     state_s, met_s = ts_s.step(ts_s.init_from_params(scan.stack_layers(params_u), rng), ts_s.shard(batch))
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):  # grad_norm ~30 here: relative
         assert abs(float(met_u[k]) - float(met_s[k])) <= 1e-5 * max(1.0, abs(float(met_u[k]))), k
-    # the gradients themselves, leaf by leaf: Adam's first moment after one step is (1 - b1) times
-    # the clipped gradient (the parameters move by ~lr * sign(g), which hides a wrong magnitude)
-    g_u = scan.stack_layers(_host(state_u.opt_state[1][0].mu))
-    g_s = _host(state_s.opt_state[1][0].mu)
-    # float32 sums in another order: each leaf to 1e-4 of its largest entry (1e-9 at least: a
-    # leaf whose gradient is 0 in exact arithmetic holds float noise on both sides)
-    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(g_u)[0], jax.tree_util.tree_leaves(g_s)):
-        assert np.any(a), f"{shd.path_name(path)}: a zero gradient compares nothing"
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=max(1e-9, 1e-4 * float(np.max(np.abs(a)))),
-                                   err_msg=shd.path_name(path))
+    # the gradients themselves, leaf by leaf
+    assert_same_gradients(scan.stack_layers(_host(first_moment(state_u))), _host(first_moment(state_s)))
     want = scan.stack_layers(_host(state_u.params))
     got = _host(state_s.params)
     diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), want, got)

@@ -19,6 +19,7 @@ from mw_jax import training
 from mw_jax.config import load_config
 from mw_jax.policy import MotionWeavePolicy
 
+from adam_gradients import assert_same_gradients, first_moment  # noqa: E402
 from random_params import random_params  # noqa: E402
 
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
@@ -124,7 +125,7 @@ def setup():
     ref_state, ref_metrics = compiled[(1, 1)](jax.device_put(state0, ts1.state_shardings), ts1.shard(batch))
     return dict(cfg=cfg, policy=policy, batch=batch, state0=state0, steps=steps, compiled=compiled,
                 ref_params=jax.device_get(ref_state.params), ref_metrics=jax.device_get(ref_metrics),
-                ref_mu=jax.device_get(ref_state.opt_state[1][0].mu))
+                ref_mu=jax.device_get(first_moment(ref_state)))
 
 
 def _norm(spec):
@@ -152,7 +153,7 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
     actual = [_norm(x.sharding.spec) for x in jax.tree_util.tree_leaves(new_state)]
     assert actual == [_norm(s) for s in jax.tree_util.tree_leaves(expected, is_leaf=lambda x: isinstance(x, P))]
     emb = new_state.params["vlm"]["decoder"]["embed_tokens"]["embedding"]  # (512, 64)
-    mu = new_state.opt_state[1][0].mu["vlm"]["decoder"]["embed_tokens"]["embedding"]
+    mu = first_moment(new_state)["vlm"]["decoder"]["embed_tokens"]["embedding"]
     ln = new_state.params["vlm"]["decoder"]["norm"]["scale"]
     if mesh_fsdp > 1:
         assert _norm(emb.sharding.spec) == ("fsdp",) and _norm(mu.sharding.spec) == ("fsdp",)
@@ -170,14 +171,8 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
         ref = float(setup["ref_metrics"][k])
         assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
     assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
-    # the gradients leaf by leaf: Adam's first moment after one step is (1 - b1) * the clipped
-    # gradient (the parameters above move by ~lr * sign(g), which hides a wrong magnitude)
-    mu = jax.device_get(new_state.opt_state[1][0].mu)
-    for (path, want), got in zip(jax.tree_util.tree_flatten_with_path(setup["ref_mu"])[0],
-                                 jax.tree_util.tree_leaves(mu)):
-        assert np.any(want), f"{shd.path_name(path)}: a zero gradient compares nothing"
-        np.testing.assert_allclose(got, want, rtol=1e-4, atol=max(1e-9, 1e-4 * float(np.max(np.abs(want)))),
-                                   err_msg=shd.path_name(path))
+    # the gradients leaf by leaf, from Adam's first moment (tests/adam_gradients.py)
+    assert_same_gradients(setup["ref_mu"], jax.device_get(first_moment(new_state)))
     assert int(new_state.step) == 1
 
 
