@@ -24,12 +24,14 @@ if _FLAG not in os.environ.get("XLA_FLAGS", ""):
 # emitters as well (the fusion emitters compiled the tiny train step in 5.1 s, the older ones in
 # 2.4 s). The mask renderer pins LLVM's level (masks.RENDER_COMPILER_OPTIONS), so its
 # execution-bound ray casts keep their speed. A setting the caller gave wins.
-_COMPILE_FLAGS = {"--xla_backend_optimization_level": "0", "--xla_cpu_use_fusion_emitters": "false"}
+# (flag, whether to ask this jaxlib first: the optimisation level is long-standing, the emitter
+# switch may go with the older emitters)
+_COMPILE_FLAGS = (("--xla_backend_optimization_level=0", False), ("--xla_cpu_use_fusion_emitters=false", True))
 
 
 def _xla_accepts(flag: str) -> bool:
-    """Whether this jaxlib knows ``flag``: XLA aborts the process on an unknown flag, and the
-    emitter switch may go when the older emitters do, so a short subprocess asks first."""
+    """Whether this jaxlib knows ``flag``, asked in a short subprocess: XLA aborts the process
+    on an unknown flag."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flag)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     probe = subprocess.run([sys.executable, "-c", "import jax; jax.jit(lambda x: x + 1)(1.0)"], env=env,
@@ -37,13 +39,13 @@ def _xla_accepts(flag: str) -> bool:
     return probe.returncode == 0
 
 
-for _name, _value in _COMPILE_FLAGS.items():
-    if _name not in os.environ["XLA_FLAGS"]:
-        _flag = f"{_name}={_value}"
-        if _name == "--xla_backend_optimization_level" or _xla_accepts(_flag):
-            os.environ["XLA_FLAGS"] += " " + _flag
-        else:
-            print(f"conftest: this jaxlib does not know {_flag}; compiling without it", file=sys.stderr)
+for _flag, _probe in _COMPILE_FLAGS:
+    if _flag.split("=")[0] in os.environ["XLA_FLAGS"]:
+        continue
+    if _probe and not _xla_accepts(_flag):
+        print(f"conftest: this jaxlib does not know {_flag}; compiling without it", file=sys.stderr)
+        continue
+    os.environ["XLA_FLAGS"] += " " + _flag
 
 # One persistent XLA cache for the whole session, fresh each run: many tests (and the train.py,
 # evaluate.py and export subprocesses they start) compile the same tiny programs -- the init,
