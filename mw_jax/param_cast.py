@@ -42,6 +42,23 @@ def _open(j):
     return j.jaxpr if isinstance(j, jax.extend.core.ClosedJaxpr) else j
 
 
+def scan_loop_operands(eqn) -> int:
+    """How many of a scan's leading operands are loop constants or carries (the rest are the
+    scanned ``xs``). jax 0.10 gives ``num_consts`` and ``num_carry``; jax 0.11 gives ``ft_in``, a
+    flat tree of the groups (consts, carry, xs) whose ``len`` counts leaves. A form that is
+    neither counts every operand as a loop input: nothing under that scan is cast early."""
+    p = eqn.params
+    if "num_consts" in p and "num_carry" in p:
+        return p["num_consts"] + p["num_carry"]
+    groups = p["ft_in"].unpack() if hasattr(p.get("ft_in"), "unpack") else ()
+    if len(groups) != 3:
+        log.warning("scan parameters %s: cannot tell its loop inputs from its xs; casting none "
+                    "of its operands early", sorted(p))
+        return len(eqn.invars)
+    consts, carry, _ = groups
+    return len(consts) + len(carry)
+
+
 def _classify_use(eqn, i: int, dtype) -> str:
     name = eqn.primitive.name
     if name == "convert_element_type":
@@ -50,7 +67,7 @@ def _classify_use(eqn, i: int, dtype) -> str:
         return _CAST if ok else _OTHER
     if name not in _CALLS or _CALLS[name] not in eqn.params:
         return _OTHER
-    if name == "scan" and i < eqn.params["num_consts"] + eqn.params["num_carry"]:
+    if name == "scan" and i < scan_loop_operands(eqn):
         return _OTHER  # a loop constant or carry, not a per-iteration slice
     body = _open(eqn.params[_CALLS[name]])
     if len(body.invars) != len(eqn.invars):

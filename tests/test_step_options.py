@@ -125,7 +125,7 @@ def _scan_xs_dtypes(jaxpr):
     out = []
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "scan":
-            first = eqn.params["num_consts"] + eqn.params["num_carry"]
+            first = param_cast.scan_loop_operands(eqn)
             out += [v.aval.dtype for v in eqn.invars[first:]]
     return out
 
