@@ -24,6 +24,9 @@ from mw_jax.vision import (CUDNN_ATTENTION_FWD, PALLAS_ATTENTION_FWD, InternViT,
                            _sub_jaxprs, checkpoint_policy, remat_block)
 
 M = load_config("tiny").model
+# a matmul that XLA's GPU compile hands to cuBLAS(Lt) is a custom call, not a dot instruction
+_LIBRARY_GEMM = r'custom_call_target="__cublas\$(?:lt\$matmul|gemm)'
+
 KEY = jax.random.key(0)
 
 
@@ -54,10 +57,15 @@ def test_vit_block_backward_skips_the_attention_output_recompute():
     for remat in ("none", "dots", "dots_attn"):
         f, params = _grad_of_block(VisionBlock, remat, (M.vision, jnp.float32), x)
         text = f.lower(params, x).compile().as_text()
-        counts[remat] = len(re.findall(r"= \S+ dot\(", text))
-    # 6 projections (+2 dots each backward) and QK^T, PV (+2 each): 24 without remat; "dots"
-    # recomputes QK^T and PV (26); "dots_attn" keeps PV's output, recomputes QK^T only (25)
-    assert counts == {"none": 24, "dots": 26, "dots_attn": 25}, counts
+        counts[remat] = len(re.findall(r"= \S+ dot\(", text)) + len(re.findall(_LIBRARY_GEMM, text))
+    # "dots" recomputes QK^T and PV (+2 over no remat); "dots_attn" keeps PV's output and
+    # recomputes QK^T only (+1)
+    assert counts["dots"] - counts["none"] == 2 and counts["dots_attn"] - counts["none"] == 1, counts
+    if jax.default_backend() == "cpu":
+        # 6 projections (+2 dots each backward) and QK^T, PV (+2 each): 24 without remat. On a
+        # GPU, dot instructions alone counted 18, 20, 19 (run 19: H200, jax 0.11.2), the other
+        # matmuls being library calls or inside other kernels, so there only the differences count
+        assert counts["none"] == 24, counts
 
 
 def test_decoder_and_dit_blocks_name_their_attention_output():
