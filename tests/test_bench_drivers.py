@@ -1,5 +1,5 @@
 """bench/suite.sh and bench/short.sh as a GPU lease runs them, with every benchmark replaced by a
-stub interpreter that records its command line: which parts run, in what order, and what comes
+stub interpreter that records its command line and XLA_FLAGS: which parts run, in what order, and what comes
 back in $OUT (a device call returns at most 8 files from it). The summary step, which the suite
 runs as ``$PYTHON -``, runs in the real interpreter."""
 
@@ -17,7 +17,7 @@ def _stub(tmp_path):
     stub = tmp_path / "python"
     stub.write_text("#!/usr/bin/env bash\n"
                     f'if [ "$1" = "-" ]; then exec "{sys.executable}" "$@"; fi\n'
-                    f'echo "$*" >> "{log}"\n')
+                    f'echo "$*	XLA_FLAGS=${{XLA_FLAGS:-}}" >> "{log}"\n')
     stub.chmod(0o755)
     return stub, log
 
@@ -108,3 +108,17 @@ def test_short_decoder_cudnn_sets_both_attentions_and_runs_before_its_baseline(t
         assert "model.decoder.attention_impl=cudnn" in line.split()
         assert "model.vision.attention_impl=cudnn" in line.split()
     assert "model.decoder.attention_impl=cudnn" not in calls[2]  # the baseline
+
+
+def test_short_best_parts_time_run_19s_settings_without_then_with_dynamic_slice_fusion(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_latency", XLA_FLAGS="--xla_keep=1")
+    assert scripts == ["bench/train_step.py"] * 2 + ["bench/policy_latency.py"] * 2
+    calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
+    dsf = "--xla_gpu_enable_dynamic_slice_fusion=true"
+    for i, (args, flags) in enumerate(calls):
+        args, flags = args.split(), flags.removeprefix("XLA_FLAGS=")
+        assert {"model.vision.attention_impl=cudnn", "model.decoder.attention_impl=cudnn"} <= set(args)
+        assert ("train.mu_dtype=bfloat16" in args) == (i < 2)  # a training setting, not the policy's
+        assert ("model.euler_unroll=true" in args) == (i >= 2)
+        assert "--xla_keep=1" in flags.split()  # the caller's flags are kept
+        assert (dsf in flags.split()) == (i % 2 == 1), (i, flags)
