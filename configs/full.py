@@ -11,7 +11,8 @@ train step did not finish compiling in 470 s on an H100; scanned, it compiles in
 NVIDIA GPUs: off by default because nothing else runs it (a CPU refuses it), and the setting of
 every GPU figure since run 9 (the step 410 -> 269 ms on an H100, docs/PERFORMANCE.md).
 ``model.decoder.attention_impl=cudnn`` does the same for the decoder's causal attention (its
-rows packed, mw_jax/decoder.py); not yet timed on a GPU.
+rows packed, mw_jax/decoder.py). The fastest step measured, 220.4 ms on an H200 (run 19), adds
+both, ``model.remat=dots_attn`` and ``train.mu_dtype=bfloat16`` to this config.
 """
 
 from mw_jax.config import Config, ModelConfig
