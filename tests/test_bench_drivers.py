@@ -1,7 +1,7 @@
 """bench/suite.sh and bench/short.sh as a GPU lease runs them, with every benchmark replaced by a
-stub interpreter that records its command line and XLA_FLAGS: which parts run, in what order, and what comes
-back in $OUT (a device call returns at most 8 files from it). The summary step, which the suite
-runs as ``$PYTHON -``, runs in the real interpreter."""
+stub interpreter that records its command line and XLA_FLAGS: which parts run, in what order,
+with which flags, and what comes back in $OUT (a device call returns at most 8 files from it).
+The summary step, which the suite runs as ``$PYTHON -``, runs in the real interpreter."""
 
 import os
 import pathlib
