@@ -48,6 +48,7 @@ CARDS = {
     "h200": {"device": "NVIDIA H200", "matmul_tflops": 673.5, "copy_tbps": None,
              "source": "run 19 call 4 (H200); copy not measured: vendor HBM"},
 }
+L2_BYTES = 50 * 2 ** 20  # H100 / H200 SXM: 50 MB of L2
 # the denoiser's weights under the DiT, which every Euler step multiplies by
 PER_STEP = ("blocks", "action_in", "action_out")
 
@@ -100,7 +101,7 @@ def bound(flops: float, nbytes: float, tflops: float, tbps: float) -> dict[str, 
 
 
 def rows_for(cfg: Config, batches, num_steps: int, card: dict, param_bytes: int = 2,
-             l2_bytes: int = 50 * 2 ** 20, params: dict[str, int] | None = None) -> list[dict]:
+             l2_bytes: int = L2_BYTES, params: dict[str, int] | None = None) -> list[dict]:
     """One row per batch: FLOPs, weight bytes and the vendor and measured-ceiling bounds."""
     params = params if params is not None else weight_params(param_shapes(cfg))
     peak_tflops, peak_tbps = peak_for(card["device"])

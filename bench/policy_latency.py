@@ -20,6 +20,8 @@ calls, then ``--iters`` calls each ended by ``block_until_ready``; median and p9
 about (total - encode). ``--profile-calls N`` then traces N more calls with jax.profiler and
 prints where the device time goes (bench/xprof_summary.py, components by Flax scope): its
 "idle" share of the window is the time the device waits between kernels, the launch cost.
+"vendor bound ms" is the least time the call can take on the card by its vendor peaks
+(bench/latency_bound.py), "x bound" the median over it; "-" on a card without known peaks.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ if str(_ROOT) not in sys.path:
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from bench.flops import decoder_tokens, inference_flops_per_sample, vision_tokens  # noqa: E402
+from bench import latency_bound  # noqa: E402
+from bench.flops import decoder_tokens, inference_flops_per_sample, peak_for, vision_tokens  # noqa: E402
 from mw_jax.config import load_config  # noqa: E402
 from mw_jax.policy import OBS_KEYS, MotionWeave, MotionWeavePolicy  # noqa: E402
 
@@ -76,6 +79,20 @@ def cast_tree(params, dtype):
     return jax.tree_util.tree_map(lambda x: x.astype(dt) if jnp.issubdtype(x.dtype, jnp.floating) else x, params)
 
 
+def vendor_bound_ms(cfg, weights: dict, batch: int, num_steps: int, param_dtype: str,
+                    device_kind: str) -> float | None:
+    """The least time the call can take on this card by its vendor peaks (bench/latency_bound.py:
+    model FLOPs at the bf16 matmul peak vs the weight bytes at the HBM peak), None if the card's
+    peaks are unknown (a CPU)."""
+    tflops, tbps = peak_for(device_kind)
+    if tflops is None:
+        return None
+    nbytes = latency_bound.weight_bytes(weights, cfg, batch, num_steps, jnp.dtype(param_dtype).itemsize,
+                                        latency_bound.L2_BYTES)
+    flops = batch * inference_flops_per_sample(cfg, num_steps)
+    return latency_bound.bound(flops, nbytes, tflops, tbps)["bound_ms"]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="full")
@@ -110,6 +127,7 @@ def main(argv=None):
     encode = jax.jit(lambda p, o: pol.model.apply({"params": p}, o, method=MotionWeave.encode))
     flops = inference_flops_per_sample(cfg, a.num_steps)
     batches = [int(b) for b in a.batch.split(",") if b]
+    weights = latency_bound.weight_params(jax.eval_shape(pol.init, jax.random.PRNGKey(0)))
     pdtypes = [d for d in a.param_dtype.split(",") if d]
     for pd in pdtypes:
         t0 = time.perf_counter()
@@ -136,7 +154,10 @@ def main(argv=None):
                    "num_steps": a.num_steps, "compile_s": t_compile,
                    "infer_gflop_per_sample": flops / 1e9, "model_tflops": flops * B / med / 1e12,
                    "peak_mem_gib": mem.get("peak_bytes_in_use", 0) / 2 ** 30 if mem else None,
-                   "program_gib": _program_gib(compiled)}
+                   "program_gib": _program_gib(compiled),
+                   "vendor_bound_ms": vendor_bound_ms(cfg, weights, B, a.num_steps, pd, dev.device_kind)}
+            if row["vendor_bound_ms"]:
+                row["x_vendor_bound"] = row["median_ms"] / row["vendor_bound_ms"]
             if a.breakdown:
                 if B not in encode_ms:  # one encoder program per batch, whatever the sampler
                     enc = encode.lower(params, obs).compile()
@@ -188,13 +209,14 @@ def _program_gib(compiled) -> float | None:
 def format_table(rep) -> str:
     v = rep["versions"]
     lines = [f"device {rep['device']}; jax {v['jax']}, flax {v['flax']}, python {v['python']}; config {rep['config']}",
-             "", "| mw_jax latency | batch | seq (dec/vis) | dtype | median ms | p90 ms | model TFLOP/s | peak GiB | program GiB | compile s | encode ms | DiT step ms |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "", "| mw_jax latency | batch | seq (dec/vis) | dtype | median ms | p90 ms | model TFLOP/s | peak GiB | program GiB | compile s | encode ms | DiT step ms | vendor bound ms | x bound |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rep["rows"]:
         f = lambda k, fmt=".2f": "-" if r.get(k) is None else format(r[k], fmt)  # noqa: E731
         lines.append(f"| {r['variant']} | {r['batch']} | {r['seq_len']}/{r['vision_tokens']} | {r['dtype']} | "
                      f"{r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['model_tflops']:.2f} | {f('peak_mem_gib')} | {f('program_gib')} | "
-                     f"{r['compile_s']:.1f} | {f('encode_ms')} | {f('dit_step_ms', '.3f')} |")
+                     f"{r['compile_s']:.1f} | {f('encode_ms')} | {f('dit_step_ms', '.3f')} | "
+                     f"{f('vendor_bound_ms')} | {f('x_vendor_bound')} |")
     return "\n".join(lines)
 
 

@@ -88,3 +88,17 @@ def test_vendor_peaks_match_the_most_specific_name():
     assert peak_for("NVIDIA GH200 480GB") == (989.4, 4.0)
     assert peak_for("NVIDIA H200") == (989.4, 4.8)
     assert peak_for("NVIDIA H100 80GB HBM3") == (989.4, 3.35)
+
+
+def test_policy_latency_prints_the_vendor_bound_of_a_known_card_and_none_on_cpu(capsys):
+    from bench import policy_latency
+
+    cfg = load_config("tiny")
+    weights = lb.weight_params(lb.param_shapes(cfg))
+    h100 = lb.CARDS["h100"]["device"]
+    (row,) = lb.rows_for(cfg, [3], 10, lb.CARDS["h100"], param_bytes=4, params=weights)
+    assert policy_latency.vendor_bound_ms(cfg, weights, 3, 10, "float32", h100) == row["vendor"]["bound_ms"]
+    assert policy_latency.vendor_bound_ms(cfg, weights, 3, 10, "float32", "cpu") is None
+    rep = policy_latency.main(["--config", "tiny", "--batch", "1", "--iters", "2", "--warmup", "1"])
+    assert rep["rows"][0]["vendor_bound_ms"] is None  # this CPU's peaks are unknown
+    assert "| vendor bound ms | x bound |" in capsys.readouterr().out
