@@ -44,9 +44,9 @@ from mw_jax.config import Config, load_config  # noqa: E402
 # TFLOP/s and copy TB/s (read + write of ``x + 1``). The H200's copy rate was never measured.
 CARDS = {
     "h100": {"device": "NVIDIA H100 80GB HBM3", "matmul_tflops": 692.4, "copy_tbps": 2.77,
-             "source": "run 10 (H100)"},
+             "source": "run 10"},
     "h200": {"device": "NVIDIA H200", "matmul_tflops": 673.5, "copy_tbps": None,
-             "source": "run 19 call 4 (H200); copy not measured: vendor HBM"},
+             "source": "run 19, call 4; copy not measured, so the vendor HBM rate"},
 }
 L2_BYTES = 50 * 2 ** 20  # H100 / H200 SXM: 50 MB of L2
 # the denoiser's weights under the DiT, which every Euler step multiplies by
