@@ -1,4 +1,4 @@
-"""A lower bound on the policy's latency from a card's ceilings: what no implementation beats.
+"""A lower bound on the policy's latency from a card's vendor peaks and its measured ceilings.
 
   python bench/latency_bound.py [--config full] [--batch 1,25] [--num-steps 10]
                                 [--card h100|h200] [--param-bytes 2] [--l2-mib 50]
@@ -12,8 +12,9 @@ One call (observation -> action chunk, as bench/policy_latency.py times it) must
                                     t_memory  = weight bytes / memory bandwidth.
 The bound is max(t_compute, t_memory): the two overlapped perfectly. Activations, the KV of
 attention and every non-matmul op are left out, so a real call is slower; by how much is the
-"x bound" column. Two bounds per row: from the vendor's peaks (no card beats them) and from the
-ceilings bench/ceilings.py measured on that card (what a well-tuned program can reach). The
+"x bound" column. Two bounds per row: from the vendor's peaks (no program beats them) and from the
+ceilings bench/ceilings.py measured on that card (the median rate of one large matmul and one
+large copy there: a practical bound, which a program's matmuls may exceed by a few percent). The
 weights, from the config's parameter shapes (``jax.eval_shape``, nothing allocated):
   once      every parameter of the policy except the token embedding (only the prompt's rows
             are gathered: batch x L x D) and the DiT's per-step weights;
@@ -48,7 +49,7 @@ CARDS = {
     "h200": {"device": "NVIDIA H200", "matmul_tflops": 673.5, "copy_tbps": None,
              "source": "run 19, call 4; copy not measured, so the vendor HBM rate"},
 }
-L2_BYTES = 50 * 2 ** 20  # H100 / H200 SXM: 50 MB of L2
+L2_BYTES = 50 * 2 ** 20  # H100 / H200 SXM: 50 MB of L2, taken as 50 MiB, which lowers the bound a little
 # the denoiser's weights under the DiT, which every Euler step multiplies by
 PER_STEP = ("blocks", "action_in", "action_out")
 
@@ -163,7 +164,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--num-steps", type=int, default=10)
     ap.add_argument("--card", choices=sorted(CARDS), default="h100")
     ap.add_argument("--param-bytes", type=int, default=2, help="2: bf16 weights, as the latency runs")
-    ap.add_argument("--l2-mib", type=float, default=50.0, help="L2 cache (H100 / H200 SXM: 50 MB)")
+    ap.add_argument("--l2-mib", type=float, default=50.0, help="L2 cache in MiB (H100 / H200 SXM: 50 MB)")
     ap.add_argument("--measured", action="append", default=[], metavar="LABEL@BATCH=MS")
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args(argv)
