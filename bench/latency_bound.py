@@ -38,8 +38,11 @@ _ROOT = Path(__file__).resolve().parents[1]
 if str(_ROOT) not in sys.path:
     sys.path.insert(0, str(_ROOT))
 
+import jax  # noqa: E402
+
 from bench.flops import inference_flops_per_sample, peak_for  # noqa: E402
 from mw_jax.config import Config, load_config  # noqa: E402
+from mw_jax.policy import MotionWeavePolicy  # noqa: E402
 
 # Ceilings bench/ceilings.py measured with jax (docs/PERFORMANCE.md, Ceilings): bf16 matmul
 # TFLOP/s and copy TB/s (read + write of ``x + 1``). The H200's copy rate was never measured.
@@ -56,10 +59,6 @@ PER_STEP = ("blocks", "action_in", "action_out")
 
 def param_shapes(cfg: Config):
     """The policy's parameter shapes (a pytree of ShapeDtypeStruct), nothing allocated."""
-    import jax
-
-    from mw_jax.policy import MotionWeavePolicy
-
     return jax.eval_shape(MotionWeavePolicy(cfg).init, jax.random.PRNGKey(0))
 
 
@@ -67,8 +66,6 @@ def weight_params(shapes) -> dict[str, int]:
     """Parameters by how often one call must read them: {"once", "per_step", "embedding"}.
 
     ``embedding`` is the token table, of which a call reads only its prompt's rows."""
-    import jax
-
     out = {"once": 0, "per_step": 0, "embedding": 0}
     for path, leaf in jax.tree_util.tree_flatten_with_path(shapes)[0]:
         keys = [getattr(k, "key", str(k)) for k in path]
@@ -86,8 +83,7 @@ def weight_bytes(params: dict[str, int], cfg: Config, batch: int, num_steps: int
                  param_bytes: int, l2_bytes: int) -> float:
     """Bytes of weights one call reads from device memory at least: the once-read weights, the
     prompt's embedding rows, and each step's denoiser weights less what L2 keeps between steps."""
-    prompt = cfg.model.num_visual_tokens + cfg.data.max_text_tokens + 8
-    rows = min(batch * prompt, cfg.model.decoder.vocab_size)
+    rows = min(batch * MotionWeavePolicy(cfg).prompt_length(), cfg.model.decoder.vocab_size)
     emb = rows * cfg.model.decoder.hidden_size * param_bytes
     step = params["per_step"] * param_bytes
     reread = max(0, num_steps - 1) * max(0, step - l2_bytes)
@@ -101,6 +97,15 @@ def bound(flops: float, nbytes: float, tflops: float, tbps: float) -> dict[str, 
     return {"compute_ms": t_c, "memory_ms": t_m, "bound_ms": max(t_c, t_m)}
 
 
+def call_bound(cfg: Config, params: dict[str, int], batch: int, num_steps: int, tflops: float,
+               tbps: float, param_bytes: int = 2, l2_bytes: int = L2_BYTES) -> dict[str, float]:
+    """:func:`bound` of one call of ``batch`` observations: its model FLOPs and weight bytes,
+    plus both as "flops" and "weight_bytes"."""
+    flops = batch * inference_flops_per_sample(cfg, num_steps)
+    nbytes = weight_bytes(params, cfg, batch, num_steps, param_bytes, l2_bytes)
+    return {"flops": flops, "weight_bytes": nbytes, **bound(flops, nbytes, tflops, tbps)}
+
+
 def rows_for(cfg: Config, batches, num_steps: int, card: dict, param_bytes: int = 2,
              l2_bytes: int = L2_BYTES, params: dict[str, int] | None = None) -> list[dict]:
     """One row per batch: FLOPs, weight bytes and the vendor and measured-ceiling bounds."""
@@ -110,12 +115,11 @@ def rows_for(cfg: Config, batches, num_steps: int, card: dict, param_bytes: int 
         raise ValueError(f"no vendor peak known for device {card['device']!r} (bench/flops.py PEAKS)")
     out = []
     for b in batches:
-        flops = b * inference_flops_per_sample(cfg, num_steps)
-        nbytes = weight_bytes(params, cfg, b, num_steps, param_bytes, l2_bytes)
-        vendor = bound(flops, nbytes, peak_tflops, peak_tbps)
-        measured = bound(flops, nbytes, card["matmul_tflops"], card["copy_tbps"] or peak_tbps)
-        out.append({"batch": b, "flops": flops, "weight_bytes": nbytes, "vendor": vendor,
-                    "measured": measured})
+        vendor = call_bound(cfg, params, b, num_steps, peak_tflops, peak_tbps, param_bytes, l2_bytes)
+        measured = call_bound(cfg, params, b, num_steps, card["matmul_tflops"],
+                              card["copy_tbps"] or peak_tbps, param_bytes, l2_bytes)
+        out.append({"batch": b, "flops": vendor.pop("flops"), "weight_bytes": vendor.pop("weight_bytes"),
+                    "vendor": vendor, "measured": {k: measured[k] for k in vendor}})
     return out
 
 

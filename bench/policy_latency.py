@@ -87,10 +87,8 @@ def vendor_bound_ms(cfg, weights: dict, batch: int, num_steps: int, param_dtype:
     tflops, tbps = peak_for(device_kind)
     if tflops is None:
         return None
-    nbytes = latency_bound.weight_bytes(weights, cfg, batch, num_steps, jnp.dtype(param_dtype).itemsize,
-                                        latency_bound.L2_BYTES)
-    flops = batch * inference_flops_per_sample(cfg, num_steps)
-    return latency_bound.bound(flops, nbytes, tflops, tbps)["bound_ms"]
+    return latency_bound.call_bound(cfg, weights, batch, num_steps, tflops, tbps,
+                                    jnp.dtype(param_dtype).itemsize)["bound_ms"]
 
 
 def main(argv=None):
@@ -127,7 +125,7 @@ def main(argv=None):
     encode = jax.jit(lambda p, o: pol.model.apply({"params": p}, o, method=MotionWeave.encode))
     flops = inference_flops_per_sample(cfg, a.num_steps)
     batches = [int(b) for b in a.batch.split(",") if b]
-    weights = latency_bound.weight_params(jax.eval_shape(pol.init, jax.random.PRNGKey(0)))
+    weights = latency_bound.weight_params(latency_bound.param_shapes(cfg))
     pdtypes = [d for d in a.param_dtype.split(",") if d]
     for pd in pdtypes:
         t0 = time.perf_counter()
