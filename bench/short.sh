@@ -55,6 +55,10 @@
 #      towers, the Euler loop and the DiT's blocks unrolled; 3-call profile), then the same with
 #      the dynamic-slice fusion: at batch 1, 4.6 of 15.7 ms went to 1283 MemcpyD2D a call. ~250 s.
 #      Not in the default parts: SHORT_PARTS="best_latency best"
+#   0e. best_cast: part best's first row with train.cast_params=bf16_kernels (the twenty-first
+#      session): the kernels cast to bfloat16 once per step, before the towers' scans, so each
+#      layer reads a bfloat16 slice instead of casting its float32 one in the forward and again
+#      in the rematerialised forward. ~80 s. Not in the default parts
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
 # docs/PERFORMANCE_LOG.md, ninth session);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
@@ -157,6 +161,9 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       XLA_FLAGS="${XLA_FLAGS:-} $DSF_FLAG" \
         part train_step_best_dsf 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --profile-steps 2 --timeout 145 $BEST_STEP ;;
+    best_cast)  # the fastest step of run 19 with the kernels cast to bfloat16 once per step, outside the scans
+      part train_step_best_cast 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
+        --steps 20 --timeout 145 $BEST_STEP train.cast_params=bf16_kernels ;;
     best_latency)  # the fastest policy of run 19, then the same with XLA's dynamic-slice fusion
       part latency_best 140 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best.json" $BEST_LATENCY
@@ -181,7 +188,7 @@ n=0  # polled every second, packed every 10: the call ends within a second of it
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
 cat "$S/machine.txt"
-for f in train_step_best train_step_best_dsf latency_best latency_best_dsf train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
+for f in train_step_best train_step_best_dsf train_step_best_cast latency_best latency_best_dsf train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done

@@ -122,3 +122,12 @@ def test_short_best_parts_time_run_19s_settings_without_then_with_dynamic_slice_
         assert ("model.euler_unroll=true" in args) == (i >= 2)
         assert "--xla_keep=1" in flags.split()  # the caller's flags are kept
         assert (dsf in flags.split()) == (i % 2 == 1), (i, flags)
+
+
+def test_short_best_cast_is_the_best_step_with_the_kernels_cast_once(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_cast")
+    assert scripts == ["bench/train_step.py"] * 3
+    calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert ["train.cast_params=bf16_kernels" in args for args in calls] == [False, False, True]
+    assert set(calls[0]) - set(calls[2]) == {"--profile-steps", "2"}  # otherwise the best step's args
+    assert set(calls[2]) - set(calls[0]) == {"train.cast_params=bf16_kernels"}
