@@ -88,6 +88,11 @@ BEST_LATENCY="$BEST_MODEL model.euler_unroll=true model.dit.scan_unroll=12"
 # lets a library GEMM read a dynamic slice of its operand in place: the scanned towers' weight
 # slices, which batch 1 copies (MemcpyD2D, 4.6 of 15.7 ms in run 19) before each matmul
 DSF_FLAG="--xla_gpu_enable_dynamic_slice_fusion=true"
+# SHORT_KEEP_TRACES=1: the best parts keep their traces and compiled HLO (--profile-dir) under
+# $S/traces, packed once at the end into $OUT/traces.tgz, for bench/xprof_summary.py offline
+trace_args() {  # trace_args NAME: --profile-dir for part NAME when traces are kept
+  [ "${SHORT_KEEP_TRACES:-0}" = 1 ] && echo "--profile-dir $S/traces/$1"
+}
 part() {  # part NAME TIMEOUT CMD...: run, log to $S/NAME.log, record rc and seconds
   local name=$1 t=$2; shift 2
   local t0=$(date +%s)
@@ -157,19 +162,21 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn ;;
     best)  # the fastest step of run 19, then the same with XLA's dynamic-slice fusion
       part train_step_best 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
-        --steps 20 --profile-steps 2 --timeout 145 $BEST_STEP
+        --steps 20 --profile-steps 2 --timeout 145 $(trace_args train_step_best) $BEST_STEP
       XLA_FLAGS="${XLA_FLAGS:-} $DSF_FLAG" \
         part train_step_best_dsf 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
-        --steps 20 --profile-steps 2 --timeout 145 $BEST_STEP ;;
+        --steps 20 --profile-steps 2 --timeout 145 $(trace_args train_step_best_dsf) $BEST_STEP ;;
     best_cast)  # the fastest step of run 19 with the kernels cast to bfloat16 once per step, outside the scans
       part train_step_best_cast 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --timeout 145 $BEST_STEP train.cast_params=bf16_kernels ;;
     best_latency)  # the fastest policy of run 19, then the same with XLA's dynamic-slice fusion
       part latency_best 140 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
-        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best.json" $BEST_LATENCY
+        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best.json" $(trace_args latency_best) \
+        $BEST_LATENCY
       XLA_FLAGS="${XLA_FLAGS:-} $DSF_FLAG" \
         part latency_best_dsf 140 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
-        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_dsf.json" $BEST_LATENCY ;;
+        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_dsf.json" \
+        $(trace_args latency_best_dsf) $BEST_LATENCY ;;
     options) run_part options_step; run_part options_cast; run_part options_tests ;;
     *) echo "short.sh: unknown part $1" >> "$S/machine.txt" ;;
   esac
@@ -181,12 +188,16 @@ parts() {
   for p in $PARTS; do run_part "$p"; done
 }
 pack() {  # into a side file, then renamed: a call killed mid-write keeps the last whole archive
-  tar czf "$OUT/short.tgz.part" -C "$S" . 2>/dev/null && mv -f "$OUT/short.tgz.part" "$OUT/short.tgz"
+  tar czf "$OUT/short.tgz.part" -C "$S" --exclude ./traces . 2>/dev/null && mv -f "$OUT/short.tgz.part" "$OUT/short.tgz"
 }
 parts & P=$!
 n=0  # polled every second, packed every 10: the call ends within a second of its last part
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
+if [ -d "$S/traces" ]; then  # once, at the end: traces are large, and each returned file is capped
+  tar czf "$OUT/traces.tgz" -C "$S" traces 2>/dev/null
+  echo "traces: $(du -sh "$OUT/traces.tgz" 2>/dev/null | cut -f1) in \$OUT/traces.tgz" >> "$S/machine.txt"
+fi
 cat "$S/machine.txt"
 for f in train_step_best train_step_best_dsf train_step_best_cast latency_best latency_best_dsf train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue

@@ -1,6 +1,9 @@
 """Where a traced XLA program spends its device time: a table from a ``jax.profiler`` trace.
 
-    python bench/xprof_summary.py TRACE_DIR [--hlo compiled.txt] [--steps N] [--top 25]
+    python bench/xprof_summary.py TRACE_DIR [--hlo compiled.txt[.gz]] [--steps N] [--top 25]
+
+A trace kept by ``--profile-dir`` (bench/train_step.py, bench/policy_latency.py) holds the
+compiled module's text as TRACE_DIR/compiled.hlo.txt.gz, which ``--hlo`` defaults to.
 
 Reads the newest ``*.xplane.pb`` under TRACE_DIR with ``jax.profiler.ProfileData`` (no
 TensorBoard needed). The executed kernels are, on a GPU, every event on the device plane's
@@ -238,6 +241,8 @@ def trace_calls(call, n: int, hlo_text: str | None, trace_dir: str | None = None
 
     tmp = trace_dir is None
     trace_dir = trace_dir or tempfile.mkdtemp(prefix="mw_profile_")
+    if not tmp and hlo_text:  # kept beside the trace, for `xprof_summary.py TRACE_DIR` later
+        save_hlo(trace_dir, hlo_text)
     try:
         with jax.profiler.trace(trace_dir):
             for _ in range(n):
@@ -277,16 +282,42 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+HLO_FILE = "compiled.hlo.txt.gz"
+
+
+def save_hlo(trace_dir: str, hlo_text: str) -> str:
+    """Write the compiled module's text, gzipped, as TRACE_DIR/compiled.hlo.txt.gz; its path."""
+    import gzip
+
+    os.makedirs(trace_dir, exist_ok=True)
+    path = os.path.join(trace_dir, HLO_FILE)
+    with gzip.open(path, "wt") as f:
+        f.write(hlo_text)
+    return path
+
+
+def read_hlo(path: str) -> str:
+    """An HLO module's text from a plain or gzipped file."""
+    import gzip
+
+    opener = gzip.open if path.endswith(".gz") else open
+    with opener(path, "rt") as f:
+        return f.read()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("trace_dir")
-    p.add_argument("--hlo", help="the compiled module's text, for the per-component split")
+    p.add_argument("--hlo", help="the compiled module's text (plain or .gz), for the per-component "
+                                 f"split; default: TRACE_DIR/{HLO_FILE} where it exists")
     p.add_argument("--steps", type=int, default=1, help="steps inside the trace")
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--inference", action="store_true",
                    help="an inference program: no optimizer component (nothing is under jvp)")
     a = p.parse_args(argv)
-    hlo = open(a.hlo).read() if a.hlo else None
+    hlo_path = a.hlo or (os.path.join(a.trace_dir, HLO_FILE)
+                         if os.path.exists(os.path.join(a.trace_dir, HLO_FILE)) else None)
+    hlo = read_hlo(hlo_path) if hlo_path else None
     print(format_summary(summarize(newest_xspace(a.trace_dir), hlo, a.steps, a.top, train=not a.inference)))
     return 0
 

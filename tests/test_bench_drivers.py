@@ -131,3 +131,15 @@ def test_short_best_cast_is_the_best_step_with_the_kernels_cast_once(tmp_path):
     assert ["train.cast_params=bf16_kernels" in args for args in calls] == [False, False, True]
     assert set(calls[0]) - set(calls[2]) == {"--profile-steps", "2"}  # otherwise the best step's args
     assert set(calls[2]) - set(calls[0]) == {"train.cast_params=bf16_kernels"}
+
+
+def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _run("short.sh", tmp_path / "a", SHORT_PARTS="best_latency")
+    assert "--profile-dir" not in (tmp_path / "a" / "calls.log").read_text()
+    _run("short.sh", tmp_path / "b", SHORT_PARTS="best best_latency", SHORT_KEEP_TRACES="1")
+    for line in (tmp_path / "b" / "calls.log").read_text().splitlines():
+        args = line.split("\t")[0].split()
+        name = args[args.index("--profile-dir") + 1].rsplit("/", 1)[1]
+        assert name in {"train_step_best", "train_step_best_dsf", "latency_best", "latency_best_dsf"}

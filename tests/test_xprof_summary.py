@@ -43,12 +43,18 @@ def test_summary_of_a_trace_maps_kernels_to_named_scopes(tmp_path):
     assert "| class |" in xs.format_summary(s)
 
 
-def test_trace_calls_summarises_and_reports_failure_without_raising(tmp_path):
+def test_trace_calls_summarises_keeps_the_hlo_and_reports_failure_without_raising(tmp_path, capsys):
     f = jax.jit(lambda x: jnp.tanh(x @ x))
     x = jnp.ones((128, 128))
     f(x).block_until_ready()
     s = xs.trace_calls(lambda: f(x), 2, f.lower(x).compile().as_text(), str(tmp_path), train=False)
     assert "error" not in s and s["steps"] == 2 and s["kernels"] >= 1 and s["xspace"].startswith(str(tmp_path))
+
+    # a kept trace holds the compiled text, so main re-summarises it later with the split
+    assert (tmp_path / xs.HLO_FILE).exists()
+    assert xs.read_hlo(str(tmp_path / xs.HLO_FILE)) == f.lower(x).compile().as_text()
+    assert xs.main([str(tmp_path), "--steps", "2", "--inference"]) == 0
+    assert "mapped to an op_name" in capsys.readouterr().out
 
     def broken():
         raise RuntimeError("no CUPTI")
