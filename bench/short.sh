@@ -89,7 +89,7 @@ BEST_LATENCY="$BEST_MODEL model.euler_unroll=true model.dit.scan_unroll=12"
 # slices, which batch 1 copies (MemcpyD2D, 4.6 of 15.7 ms in run 19) before each matmul
 DSF_FLAG="--xla_gpu_enable_dynamic_slice_fusion=true"
 # SHORT_KEEP_TRACES=1: the best parts keep their traces and compiled HLO (--profile-dir) under
-# $S/traces, packed once at the end into $OUT/traces.tgz, for bench/xprof_summary.py offline
+# $S/traces, each packed as its part ends into $OUT/trace_NAME.tgz, for bench/xprof_summary.py offline
 trace_args() {  # trace_args NAME: --profile-dir for part NAME when traces are kept
   [ "${SHORT_KEEP_TRACES:-0}" = 1 ] && echo "--profile-dir $S/traces/$1"
 }
@@ -98,6 +98,10 @@ part() {  # part NAME TIMEOUT CMD...: run, log to $S/NAME.log, record rc and sec
   local t0=$(date +%s)
   timeout -k 10 "$t" "$@" > "$S/$name.log" 2>&1
   echo "$name rc=$? $(( $(date +%s) - t0 ))s" >> "$S/machine.txt"
+  if [ -d "$S/traces/$name" ]; then  # its own archive, packed as the part ends: each returned file is capped
+    tar czf "$OUT/trace_$name.tgz" -C "$S/traces" "$name" 2>/dev/null
+    echo "trace $name: $(du -sh "$OUT/trace_$name.tgz" 2>/dev/null | cut -f1)" >> "$S/machine.txt"
+  fi
 }
 options_remat() {  # options_step's --remat list: SHORT_OPTIONS_REMAT, else by the card's memory
   if [ -n "${SHORT_OPTIONS_REMAT:-}" ]; then echo "$SHORT_OPTIONS_REMAT"; return; fi
@@ -194,10 +198,6 @@ parts & P=$!
 n=0  # polled every second, packed every 10: the call ends within a second of its last part
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
-if [ -d "$S/traces" ]; then  # once, at the end: traces are large, and each returned file is capped
-  tar czf "$OUT/traces.tgz" -C "$S" traces 2>/dev/null
-  echo "traces: $(du -sh "$OUT/traces.tgz" 2>/dev/null | cut -f1) in \$OUT/traces.tgz" >> "$S/machine.txt"
-fi
 cat "$S/machine.txt"
 for f in train_step_best train_step_best_dsf train_step_best_cast latency_best latency_best_dsf train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
