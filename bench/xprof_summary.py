@@ -65,17 +65,54 @@ def kernel_class(name: str, hlo_op: str = "") -> str:
     return "fusion/other"
 
 
-def op_names_from_hlo(text: str) -> dict[str, str]:
-    """{instruction name: op_name metadata} for every instruction of an HLO module's text.
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(\S+)")
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_OP_NAME = re.compile(r"metadata=\{[^}]*?op_name=\"([^\"]+)\"")
+_CALLS = re.compile(r"calls=%?([\w.\-]+)")
 
-    Each name is also entered sanitised ('.' and '-' -> '_'), the form a GPU kernel is named
-    in ("fusion.1000" runs as kernel "fusion_1000")."""
+
+def hlo_instructions(text: str) -> dict[str, tuple[str | None, str]]:
+    """{instruction name: (op_name metadata or None, result type)} of an HLO module's text.
+
+    An instruction without metadata of its own (a fusion XLA built without it) takes the op_name
+    of the computation it calls: its ROOT's, else the first one inside. Each name is also entered
+    sanitised ('.' and '-' -> '_'), the form a GPU kernel is named in ("fusion.1000" runs as
+    kernel "fusion_1000")."""
+    own, calls, in_comp = {}, {}, {}  # name -> (op_name, type); name -> callee; comp -> op_name
+    comp, first, root = None, None, None
+    for line in text.splitlines():
+        m = _COMPUTATION.match(line)
+        if m and "=" not in line.split("{")[0]:
+            comp, first, root = m.group(1), None, None
+            continue
+        if line.startswith("}"):
+            if comp is not None:
+                in_comp[comp] = root or first
+            comp = None
+            continue
+        m = _INSTRUCTION.match(line)
+        if not m:
+            continue
+        op = _OP_NAME.search(line)
+        op = op.group(1) if op else None
+        own[m.group(1)] = (op, m.group(2))
+        first = first or op
+        if line.lstrip().startswith("ROOT") and op:
+            root = op
+        c = _CALLS.search(line)
+        if c:
+            calls[m.group(1)] = c.group(1)
     out = {}
-    for m in re.finditer(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{[^}]*?op_name=\"([^\"]+)\"",
-                         text, re.M):
-        out[m.group(1)] = m.group(2)
-        out.setdefault(sanitize(m.group(1)), m.group(2))
+    for name, (op, typ) in own.items():
+        entry = (op or in_comp.get(calls.get(name, "")), typ)
+        out[name] = entry
+        out.setdefault(sanitize(name), entry)
     return out
+
+
+def op_names_from_hlo(text: str) -> dict[str, str]:
+    """{instruction name: op_name} of :func:`hlo_instructions`, for those that have one."""
+    return {k: op for k, (op, _) in hlo_instructions(text).items() if op}
 
 
 def sanitize(name: str) -> str:
@@ -199,10 +236,12 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
     count = collections.Counter()
     class_of = {}  # kernel name -> its class (as counted in by_class)
     by_comp = collections.Counter()
-    names = op_names_from_hlo(hlo_text) if hlo_text else {}
+    instructions = hlo_instructions(hlo_text) if hlo_text else {}
+    names = {k: v for k, v in instructions.items() if v[0]}  # those with an op_name
     op_at = _OpAt(ops)
+    where = {}  # kernel name -> (op_name, result type) of its first mapped event
 
-    def lookup(instruction: str | None) -> str | None:  # HLO (or kernel) name -> op_name
+    def lookup(instruction: str | None):  # HLO (or kernel) name -> (op_name, type)
         return (names.get(instruction) or names.get(sanitize(instruction))) if instruction else None
 
     mapped = 0.0
@@ -212,9 +251,11 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         by_kernel[name] += dur
         count[name] += 1
         if names:
-            op_name = lookup(hlo_op) or lookup(name) or (lookup(op_at(t0)) if ops else None)
-            mapped += dur if op_name else 0.0
-            by_comp[component_of(op_name, train)] += dur
+            found = lookup(hlo_op) or lookup(name) or (lookup(op_at(t0)) if ops else None)
+            if found:
+                where.setdefault(name, found)
+            mapped += dur if found else 0.0
+            by_comp[component_of(found[0] if found else None, train)] += dur
     ms = lambda ns: ns / 1e6 / steps  # noqa: E731 - per step, in ms
     return {
         "on_device": on_device, "steps": steps, "kernels": len(events) // steps,
@@ -223,8 +264,9 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         "idle_frac": 1.0 - busy / (end - start) if end > start else 0.0,
         "by_class_ms": {k: ms(v) for k, v in by_class.most_common()},
         "by_component_ms": {k: ms(v) for k, v in by_comp.most_common()},
-        "top_kernels": [{"name": k, "ms": ms(v), "calls": count[k] // steps,
-                         "class": class_of[k]} for k, v in by_kernel.most_common(top)],
+        "top_kernels": [{"name": k, "ms": ms(v), "calls": count[k] // steps, "class": class_of[k],
+                         "op_name": where.get(k, (None, None))[0], "type": where.get(k, (None, None))[1]}
+                        for k, v in by_kernel.most_common(top)],
     }
 
 
@@ -275,11 +317,22 @@ def format_summary(s: dict) -> str:
         lines += ["", "| component | ms / step | % of kernel time |", "|---|---:|---:|"]
         for k, v in s["by_component_ms"].items():
             lines.append(f"| {k} | {v:.2f} | {100 * v / tot:.1f} |")
-    lines += ["", "| kernel | class | calls / step | ms / step | % |", "|---|---|---:|---:|---:|"]
+    detail = any(r.get("op_name") for r in s["top_kernels"])
+    lines += ["", "| kernel | class | calls / step | ms / step | %" + (" | result | op_name (tail)" if detail else "")
+              + " |", "|---|---|---:|---:|---:|" + ("---|---|" if detail else "")]
     for r in s["top_kernels"]:
         name = r["name"] if len(r["name"]) <= 90 else r["name"][:87] + "..."
-        lines.append(f"| `{name}` | {r['class']} | {r['calls']} | {r['ms']:.3f} | {100 * r['ms'] / tot:.1f} |")
+        row = f"| `{name}` | {r['class']} | {r['calls']} | {r['ms']:.3f} | {100 * r['ms'] / tot:.1f} |"
+        if detail:
+            typ = (r.get("type") or "")[:60]
+            row += f" `{typ}` | `{op_tail(r.get('op_name'))}` |"
+        lines.append(row)
     return "\n".join(lines)
+
+
+def op_tail(op_name: str | None, parts: int = 4) -> str:
+    """The last ``parts`` '/'-separated scopes of an op_name, which name the layer and the op."""
+    return "/".join(op_name.split("/")[-parts:]) if op_name else ""
 
 
 HLO_FILE = "compiled.hlo.txt.gz"
@@ -305,6 +358,17 @@ def read_hlo(path: str) -> str:
         return f.read()
 
 
+def kept_hlo(xspace: str, trace_dir: str) -> str | None:
+    """The compiled.hlo.txt.gz nearest above a trace file, up to TRACE_DIR; None if none."""
+    d, top = os.path.dirname(os.path.abspath(xspace)), os.path.abspath(trace_dir)
+    while True:
+        if os.path.exists(os.path.join(d, HLO_FILE)):
+            return os.path.join(d, HLO_FILE)
+        if d == top or os.path.dirname(d) == d:
+            return None
+        d = os.path.dirname(d)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("trace_dir")
@@ -315,10 +379,10 @@ def main(argv=None) -> int:
     p.add_argument("--inference", action="store_true",
                    help="an inference program: no optimizer component (nothing is under jvp)")
     a = p.parse_args(argv)
-    hlo_path = a.hlo or (os.path.join(a.trace_dir, HLO_FILE)
-                         if os.path.exists(os.path.join(a.trace_dir, HLO_FILE)) else None)
+    xspace = newest_xspace(a.trace_dir)
+    hlo_path = a.hlo or kept_hlo(xspace, a.trace_dir)
     hlo = read_hlo(hlo_path) if hlo_path else None
-    print(format_summary(summarize(newest_xspace(a.trace_dir), hlo, a.steps, a.top, train=not a.inference)))
+    print(format_summary(summarize(xspace, hlo, a.steps, a.top, train=not a.inference)))
     return 0
 
 

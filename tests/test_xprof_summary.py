@@ -111,3 +111,30 @@ def test_an_empty_trace_is_named(tmp_path):
         xs.summarize(path)
     with pytest.raises(ValueError, match=path.rsplit("/", 1)[-1].replace(".", r"\.")):
         xs.summarize(path)
+
+
+def test_a_fusion_without_metadata_takes_its_computations_op_name_and_rows_show_it():
+    hlo = "\n".join([
+        "%fused_computation.9 (param_0: f32[16,1025,4096]) -> bf16[16,1025,4096] {",
+        "  %param_0 = f32[16,1025,4096]{2,1,0} parameter(0)",
+        '  %m = f32[16,1025,4096]{2,1,0} multiply(%param_0, %param_0), metadata={op_name="jit(step_fn)/x/mul"}',
+        '  ROOT %c = bf16[16,1025,4096]{2,1,0} convert(%m), '
+        'metadata={op_name="jit(step_fn)/transpose(jvp(MotionWeave))/vlm/vision/layers/mlp/convert_element_type"}',
+        "}",
+        "",
+        "ENTRY %main (p: f32[16,1025,4096]) -> bf16[16,1025,4096] {",
+        "  %p = f32[16,1025,4096]{2,1,0} parameter(0)",
+        "  ROOT %loop_convert_multiply_fusion = bf16[16,1025,4096]{2,1,0} fusion(%p), kind=kLoop, "
+        "calls=%fused_computation.9",
+        "}",
+    ])
+    ins = xs.hlo_instructions(hlo)
+    assert ins["loop_convert_multiply_fusion"] == (
+        "jit(step_fn)/transpose(jvp(MotionWeave))/vlm/vision/layers/mlp/convert_element_type",
+        "bf16[16,1025,4096]{2,1,0}")
+    s = xs.summarize_events([(0.0, 2e6, "loop_convert_multiply_fusion", "")], True, (), hlo)
+    assert s["by_component_ms"] == {"vision": 2.0}
+    row = s["top_kernels"][0]
+    assert row["type"].startswith("bf16[16,1025,4096]") and row["op_name"].endswith("convert_element_type")
+    table = xs.format_summary(s)
+    assert "`bf16[16,1025,4096]{2,1,0}` | `vision/layers/mlp/convert_element_type` |" in table
