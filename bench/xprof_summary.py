@@ -66,7 +66,7 @@ def kernel_class(name: str, hlo_op: str = "") -> str:
 
 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(\S+)")
-_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")  # unindented, ends with "{"
 _OP_NAME = re.compile(r"metadata=\{[^}]*?op_name=\"([^\"]+)\"")
 _CALLS = re.compile(r"calls=%?([\w.\-]+)")
 
@@ -82,7 +82,7 @@ def hlo_instructions(text: str) -> dict[str, tuple[str | None, str]]:
     comp, first, root = None, None, None
     for line in text.splitlines():
         m = _COMPUTATION.match(line)
-        if m and "=" not in line.split("{")[0]:
+        if m and not line[:1].isspace():
             comp, first, root = m.group(1), None, None
             continue
         if line.startswith("}"):

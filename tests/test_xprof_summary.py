@@ -138,3 +138,14 @@ def test_a_fusion_without_metadata_takes_its_computations_op_name_and_rows_show_
     assert row["type"].startswith("bf16[16,1025,4096]") and row["op_name"].endswith("convert_element_type")
     table = xs.format_summary(s)
     assert "`bf16[16,1025,4096]{2,1,0}` | `vision/layers/mlp/convert_element_type` |" in table
+
+
+def test_computation_headers_with_tuple_index_comments_are_read_as_headers():
+    """A while body's header carries "/*index=5*/" comments: an "=" that is not an instruction."""
+    hlo = "\n".join([
+        "%body.3 (t: (s32[], f32[8], /*index=2*/f32[8])) -> (s32[], f32[8], /*index=2*/f32[8]) {",
+        '  ROOT %r = f32[8]{0} add(%a, %b), metadata={op_name="jit(step_fn)/jvp(x)/vision/add"}',
+        "}",
+        "  %w = f32[8]{0} fusion(%p), kind=kLoop, calls=%body.3",
+    ])
+    assert xs.hlo_instructions(hlo)["w"][0] == "jit(step_fn)/jvp(x)/vision/add"
