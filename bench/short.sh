@@ -49,13 +49,14 @@
 #      SHORT_PARTS="decoder_cudnn cudnn" (~400 s); the latency rows' is the latency part's
 #      hoisted rows on the same machine. Not in the default parts
 #   0c. best: the fastest train step of run 19 (H200, nineteenth session: 220.4 ms, remat=dots_attn,
-#      cuDNN attention in both towers, train.mu_dtype=bfloat16; 20 steps, 2-step profile), then the
-#      same with --xla_gpu_enable_dynamic_slice_fusion=true (DSF_FLAG below). ~300 s
+#      cuDNN attention in both towers, train.mu_dtype=bfloat16; 20 steps, 2-step profile). ~90 s.
+#      (Until the twenty-first session it had a second row with
+#      --xla_gpu_enable_dynamic_slice_fusion=true; jaxlib 0.11.2 has that on by default, which its
+#      dumped debug options show, so run 19 already ran with it and the row was a repeat)
 #   0d. best_latency: the fastest policy of run 19 (14.36 / 95.59 ms at batch 1 / 25: cuDNN in both
-#      towers, the Euler loop and the DiT's blocks unrolled; 3-call profile), then the same with
-#      the dynamic-slice fusion: at batch 1, 4.6 of 15.7 ms went to 1283 MemcpyD2D a call. ~250 s.
+#      towers, the Euler loop and the DiT's blocks unrolled; 3-call profile). ~80 s.
 #      Not in the default parts: SHORT_PARTS="best_latency best"
-#   0e. best_cast: part best's first row with train.cast_params=bf16_kernels (the twenty-first
+#   0e. best_cast: part best with train.cast_params=bf16_kernels (the twenty-first
 #      session): the kernels cast to bfloat16 once per step, before the towers' scans, so each
 #      layer reads a bfloat16 slice instead of casting its float32 one in the forward and again
 #      in the rematerialised forward. ~80 s. Not in the default parts
@@ -85,9 +86,6 @@ B=${SHORT_BATCH:-16}
 BEST_MODEL="model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn"
 BEST_STEP="$BEST_MODEL train.mu_dtype=bfloat16"
 BEST_LATENCY="$BEST_MODEL model.euler_unroll=true model.dit.scan_unroll=12"
-# lets a library GEMM read a dynamic slice of its operand in place: the scanned towers' weight
-# slices, which batch 1 copies (MemcpyD2D, 4.6 of 15.7 ms in run 19) before each matmul
-DSF_FLAG="--xla_gpu_enable_dynamic_slice_fusion=true"
 # SHORT_KEEP_TRACES=1: the best parts keep their traces and compiled HLO (--profile-dir) under
 # $S/traces, each packed as its part ends into $OUT/trace_NAME.tgz, for bench/xprof_summary.py offline
 trace_args() {  # trace_args NAME: --profile-dir for part NAME when traces are kept
@@ -164,23 +162,16 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
     latency)
       part latency_cudnn 240 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" --iters 30 \
         --param-dtype bfloat16 --breakdown --profile-calls 3 --sampler hoisted,stepwise --json "$S/latency_cudnn.json" model.vision.attention_impl=cudnn ;;
-    best)  # the fastest step of run 19, then the same with XLA's dynamic-slice fusion
+    best)  # the fastest step of run 19
       part train_step_best 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
-        --steps 20 --profile-steps 2 --timeout 145 $(trace_args train_step_best) $BEST_STEP
-      XLA_FLAGS="${XLA_FLAGS:-} $DSF_FLAG" \
-        part train_step_best_dsf 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
-        --steps 20 --profile-steps 2 --timeout 145 $(trace_args train_step_best_dsf) $BEST_STEP ;;
+        --steps 20 --profile-steps 2 --timeout 145 $(trace_args train_step_best) $BEST_STEP ;;
     best_cast)  # the fastest step of run 19 with the kernels cast to bfloat16 once per step, outside the scans
       part train_step_best_cast 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --timeout 145 $BEST_STEP train.cast_params=bf16_kernels ;;
-    best_latency)  # the fastest policy of run 19, then the same with XLA's dynamic-slice fusion
+    best_latency)  # the fastest policy of run 19
       part latency_best 140 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best.json" $(trace_args latency_best) \
-        $BEST_LATENCY
-      XLA_FLAGS="${XLA_FLAGS:-} $DSF_FLAG" \
-        part latency_best_dsf 140 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
-        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_dsf.json" \
-        $(trace_args latency_best_dsf) $BEST_LATENCY ;;
+        $BEST_LATENCY ;;
     options) run_part options_step; run_part options_cast; run_part options_tests ;;
     *) echo "short.sh: unknown part $1" >> "$S/machine.txt" ;;
   esac
@@ -199,7 +190,7 @@ n=0  # polled every second, packed every 10: the call ends within a second of it
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
 cat "$S/machine.txt"
-for f in train_step_best train_step_best_dsf train_step_best_cast latency_best latency_best_dsf train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
+for f in train_step_best train_step_best_cast latency_best train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
   [ -f "$S/$f.log" ] || continue
   echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
 done

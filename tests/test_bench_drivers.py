@@ -110,27 +110,25 @@ def test_short_decoder_cudnn_sets_both_attentions_and_runs_before_its_baseline(t
     assert "model.decoder.attention_impl=cudnn" not in calls[2]  # the baseline
 
 
-def test_short_best_parts_time_run_19s_settings_without_then_with_dynamic_slice_fusion(tmp_path):
+def test_short_best_parts_time_run_19s_settings_and_keep_the_callers_flags(tmp_path):
     _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_latency", XLA_FLAGS="--xla_keep=1")
-    assert scripts == ["bench/train_step.py"] * 2 + ["bench/policy_latency.py"] * 2
+    assert scripts == ["bench/train_step.py", "bench/policy_latency.py"]
     calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
-    dsf = "--xla_gpu_enable_dynamic_slice_fusion=true"
     for i, (args, flags) in enumerate(calls):
         args, flags = args.split(), flags.removeprefix("XLA_FLAGS=")
         assert {"model.vision.attention_impl=cudnn", "model.decoder.attention_impl=cudnn"} <= set(args)
-        assert ("train.mu_dtype=bfloat16" in args) == (i < 2)  # a training setting, not the policy's
-        assert ("model.euler_unroll=true" in args) == (i >= 2)
-        assert "--xla_keep=1" in flags.split()  # the caller's flags are kept
-        assert (dsf in flags.split()) == (i % 2 == 1), (i, flags)
+        assert ("train.mu_dtype=bfloat16" in args) == (i == 0)  # a training setting, not the policy's
+        assert ("model.euler_unroll=true" in args) == (i == 1)
+        assert flags.split() == ["--xla_keep=1"]  # the caller's flags, and no others
 
 
 def test_short_best_cast_is_the_best_step_with_the_kernels_cast_once(tmp_path):
     _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_cast")
-    assert scripts == ["bench/train_step.py"] * 3
+    assert scripts == ["bench/train_step.py"] * 2
     calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
-    assert ["train.cast_params=bf16_kernels" in args for args in calls] == [False, False, True]
-    assert set(calls[0]) - set(calls[2]) == {"--profile-steps", "2"}  # otherwise the best step's args
-    assert set(calls[2]) - set(calls[0]) == {"train.cast_params=bf16_kernels"}
+    assert ["train.cast_params=bf16_kernels" in args for args in calls] == [False, True]
+    assert set(calls[0]) - set(calls[1]) == {"--profile-steps", "2"}  # otherwise the best step's args
+    assert set(calls[1]) - set(calls[0]) == {"train.cast_params=bf16_kernels"}
 
 
 def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
@@ -142,4 +140,4 @@ def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
     for line in (tmp_path / "b" / "calls.log").read_text().splitlines():
         args = line.split("\t")[0].split()
         name = args[args.index("--profile-dir") + 1].rsplit("/", 1)[1]
-        assert name in {"train_step_best", "train_step_best_dsf", "latency_best", "latency_best_dsf"}
+        assert name in {"train_step_best", "latency_best"}
