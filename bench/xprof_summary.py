@@ -245,11 +245,17 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         return (names.get(instruction) or names.get(sanitize(instruction))) if instruction else None
 
     mapped = 0.0
+    copies = collections.Counter()  # copy-class time by the HLO instruction it ran for
+    copy_calls = collections.Counter()
     for t0, dur, name, hlo_op in events:
         cls = class_of.setdefault(name, kernel_class(name, hlo_op))
         by_class[cls] += dur
         by_kernel[name] += dur
         count[name] += 1
+        if cls == "copy/transpose":
+            instr = hlo_op or (op_at(t0) if ops else None) or name
+            copies[instr] += dur
+            copy_calls[instr] += 1
         if names:
             found = lookup(hlo_op) or lookup(name) or (lookup(op_at(t0)) if ops else None)
             if found:
@@ -267,6 +273,9 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         "top_kernels": [{"name": k, "ms": ms(v), "calls": count[k] // steps, "class": class_of[k],
                          "op_name": where.get(k, (None, None))[0], "type": where.get(k, (None, None))[1]}
                         for k, v in by_kernel.most_common(top)],
+        "top_copies": [{"instruction": k, "ms": ms(v), "calls": copy_calls[k] // steps,
+                        "op_name": (lookup(k) or (None, None))[0], "type": (lookup(k) or (None, None))[1]}
+                       for k, v in copies.most_common(min(top, 15))],
     }
 
 
@@ -327,6 +336,12 @@ def format_summary(s: dict) -> str:
             typ = (r.get("type") or "")[:60]
             row += f" `{typ}` | `{op_tail(r.get('op_name'))}` |"
         lines.append(row)
+    if s.get("top_copies"):
+        lines += ["", "| copy/transpose, by HLO instruction | calls / step | ms / step | result | op_name (tail) |",
+                  "|---|---:|---:|---|---|"]
+        for r in s["top_copies"]:
+            lines.append(f"| `{r['instruction'][:60]}` | {r['calls']} | {r['ms']:.3f} | `{(r.get('type') or '')[:60]}` "
+                         f"| `{op_tail(r.get('op_name'))}` |")
     return "\n".join(lines)
 
 

@@ -149,3 +149,22 @@ def test_computation_headers_with_tuple_index_comments_are_read_as_headers():
         "  %w = f32[8]{0} fusion(%p), kind=kLoop, calls=%body.3",
     ])
     assert xs.hlo_instructions(hlo)["w"][0] == "jit(step_fn)/jvp(x)/vision/add"
+
+
+def test_copies_are_grouped_by_the_hlo_instruction_they_ran_for():
+    """Run 19's 1283 MemcpyD2D a call all share one kernel name; the enclosing XLA op tells them apart."""
+    hlo = "\n".join([
+        "ENTRY %main (p: bf16[28,1536,8960]) -> bf16[1536,8960] {",
+        "  %dynamic-slice.4 = bf16[1,1536,8960]{2,1,0} dynamic-slice(%p, %i, %z, %z), "
+        'dynamic_slice_sizes={1,1536,8960}, metadata={op_name="jit(policy)/vlm/decoder/while/body/dynamic_slice"}',
+        '  %copy.9 = bf16[1536,8960]{1,0} copy(%q), metadata={op_name="jit(policy)/dit/transpose"}',
+        "}"])
+    kernels = [(0.0, 1e6, "MemcpyD2D", ""), (2e6, 1e6, "MemcpyD2D", ""), (4e6, 3e6, "MemcpyD2D", ""),
+               (8e6, 1e6, "fusion_3", "")]
+    ops = [(0.0, 1.5e6, "dynamic-slice.4"), (1.9e6, 1.5e6, "dynamic-slice.4"), (3.9e6, 3.5e6, "copy.9")]
+    s = xs.summarize_events(kernels, True, ops, hlo, steps=1, train=False)
+    assert [(r["instruction"], r["calls"], r["ms"]) for r in s["top_copies"]] == [
+        ("copy.9", 1, 3.0), ("dynamic-slice.4", 2, 2.0)]
+    assert s["top_copies"][1]["type"].startswith("bf16[1,1536,8960]")
+    assert "| `dynamic-slice.4` | 2 | 2.000 | `bf16[1,1536,8960]{2,1,0}` | `decoder/while/body/dynamic_slice` |" \
+        in xs.format_summary(s)
