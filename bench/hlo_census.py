@@ -78,6 +78,12 @@ def census(hlo_text: str) -> dict:
 
 def lower_step_text(config: str, overrides: list[str], remat: str, batch: int) -> str:
     """StableHLO text of the train step (unscanned, abstract inputs) for one remat policy."""
+    return lower_step(config, [*overrides, "model.scan_layers=False"], remat, batch).as_text()
+
+
+def lower_step(config: str, overrides: list[str], remat: str, batch: int):
+    """The sharded train step of ``mw_jax.training`` lowered on abstract inputs (``jax.stages.Lowered``)
+    for one remat policy and global batch; nothing is allocated."""
     import jax
 
     from mw_jax import sharding as shd
@@ -85,13 +91,12 @@ def lower_step_text(config: str, overrides: list[str], remat: str, batch: int) -
     from mw_jax.config import load_config
     from mw_jax.policy import MotionWeavePolicy
 
-    cfg = load_config(config, [*overrides, f"model.remat={remat}", f"train.batch_size={batch}",
-                               "model.scan_layers=False"])
+    cfg = load_config(config, [*overrides, f"model.remat={remat}", f"train.batch_size={batch}"])
     policy = MotionWeavePolicy(cfg)
     ts = training.make_train_step(policy, cfg, shd.mesh_from_config(cfg.train))
     batch_shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
                                           policy.fake_batch(batch, seed=0))
-    return ts.step.lower(ts.abstract_state(), batch_shapes).as_text()
+    return ts.step.lower(ts.abstract_state(), batch_shapes)
 
 
 def main(argv=None) -> int:

@@ -61,19 +61,9 @@ def entry_copies(hlo_text: str) -> list[dict]:
 
 def compile_step_text(config: str, overrides: list[str], remat: str, batch: int) -> str:
     """The compiled train step's HLO text (scanned towers, abstract inputs) on this backend."""
-    import jax
+    from bench.hlo_census import lower_step
 
-    from mw_jax import sharding as shd
-    from mw_jax import training
-    from mw_jax.config import load_config
-    from mw_jax.policy import MotionWeavePolicy
-
-    cfg = load_config(config, [*overrides, f"model.remat={remat}", f"train.batch_size={batch}"])
-    policy = MotionWeavePolicy(cfg)
-    ts = training.make_train_step(policy, cfg, shd.mesh_from_config(cfg.train))
-    batch_shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
-                                          policy.fake_batch(batch, seed=0))
-    return ts.step.lower(ts.abstract_state(), batch_shapes).compile().as_text()
+    return lower_step(config, overrides, remat, batch).compile().as_text()
 
 
 def main(argv=None) -> int:

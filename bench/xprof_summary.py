@@ -110,11 +110,6 @@ def hlo_instructions(text: str) -> dict[str, tuple[str | None, str]]:
     return out
 
 
-def op_names_from_hlo(text: str) -> dict[str, str]:
-    """{instruction name: op_name} of :func:`hlo_instructions`, for those that have one."""
-    return {k: op for k, (op, _) in hlo_instructions(text).items() if op}
-
-
 def sanitize(name: str) -> str:
     return re.sub(r"[.\-]", "_", name)
 
@@ -271,10 +266,8 @@ def summarize_events(events, on_device: bool, ops=(), hlo_text: str | None = Non
         "by_class_ms": {k: ms(v) for k, v in by_class.most_common()},
         "by_component_ms": {k: ms(v) for k, v in by_comp.most_common()},
         "top_kernels": [{"name": k, "ms": ms(v), "calls": count[k] // steps, "class": class_of[k],
-                         "op_name": where.get(k, (None, None))[0], "type": where.get(k, (None, None))[1]}
-                        for k, v in by_kernel.most_common(top)],
-        "top_copies": [{"instruction": k, "ms": ms(v), "calls": copy_calls[k] // steps,
-                        "op_name": (lookup(k) or (None, None))[0], "type": (lookup(k) or (None, None))[1]}
+                         **_op_and_type(where.get(k))} for k, v in by_kernel.most_common(top)],
+        "top_copies": [{"instruction": k, "ms": ms(v), "calls": copy_calls[k] // steps, **_op_and_type(lookup(k))}
                        for k, v in copies.most_common(min(top, 15))],
     }
 
@@ -308,6 +301,12 @@ def trace_calls(call, n: int, hlo_text: str | None, trace_dir: str | None = None
     if tmp:
         summary.pop("xspace", None)
     return summary
+
+
+def _op_and_type(found) -> dict:
+    """{"op_name", "type"} of a :func:`hlo_instructions` entry, both None where nothing was found."""
+    op_name, typ = found or (None, None)
+    return {"op_name": op_name, "type": typ}
 
 
 def format_summary(s: dict) -> str:
