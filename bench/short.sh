@@ -65,6 +65,17 @@
 #      update reads the stored bfloat16 moment, so XLA no longer copies the 4.0 GB of moments at
 #      the step's entry (bench/hlo_copies.py on CPU: 182 -> 64 copies). ~80 s. Not in the default
 #      parts: SHORT_PARTS="best best_optax"
+#   0g. best_unrolled: part best with the towers' and the DiT's scans unrolled (model.scan_unroll=28
+#      model.dit.scan_unroll=12: the same params, no while loop). The twenty-fourth session's
+#      deviceless GPU compile of the step (bench/gpu_aot.py, jax 0.11.2, H200 target) has 4051
+#      launches against the scanned step's 7425, none of its 800 async memcpys (13.4 GB a step of
+#      remat residuals copied into their stacks), and 32.3 GiB of temporaries against 20.2 (the
+#      scanned step's 20.2 + 18.6 GiB of arguments is run 19's measured 38.9 GiB peak). Its compile
+#      took 2.8x the scanned one's there, so the part allows 330 s; no profile. Not in the default parts
+#   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
+#      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
+#      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
+#      590 MemcpyD2D of run 19's profile. 3-call profile. Not in the default parts
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
 # docs/PERFORMANCE_LOG.md, ninth session);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
@@ -173,6 +184,13 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
     best_optax)  # part best with optax's own scale_by_adam: the A/B of scale_by_adam_stored_mu
       TRAIN_STEP_ADAM=optax part train_step_best_optax 150 "$PY" bench/train_step.py --config "$CONFIG" \
         --remat dots_attn --batch "$B" --steps 20 --timeout 145 $BEST_STEP ;;
+    best_unrolled)  # part best, no while loop: the towers' and the DiT's scans unrolled (same params)
+      part train_step_best_unrolled 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
+        --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
+    best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
+      part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
+        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \
+        $(trace_args latency_best_unrolled) $BEST_LATENCY model.scan_unroll=28 ;;
     best_cast)  # the fastest step of run 19 with the kernels cast to bfloat16 once per step, outside the scans
       part train_step_best_cast 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --timeout 145 $BEST_STEP train.cast_params=bf16_kernels ;;

@@ -141,6 +141,21 @@ def test_short_best_optax_is_the_best_step_with_optaxs_own_adam(tmp_path):
     assert (tmp_path / "env.log").read_text().splitlines() == ["TRAIN_STEP_ADAM=", "TRAIN_STEP_ADAM=optax"]
 
 
+def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_unrolled best_latency best_latency_unrolled",
+                      XLA_FLAGS="--xla_keep=1")
+    assert scripts == ["bench/train_step.py"] * 2 + ["bench/policy_latency.py"] * 2
+    calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
+    args = [c[0].split() for c in calls]
+    # the step: the best step's args (less its profile), the towers' and the DiT's scans unrolled
+    assert set(args[1]) - set(args[0]) == {"model.scan_unroll=28", "model.dit.scan_unroll=12", "325"}
+    assert set(args[0]) - set(args[1]) == {"--profile-steps", "2", "145"}  # and its child's longer timeout
+    # the policy: the best policy's args (the DiT already unrolled) with the towers unrolled too
+    json_less = [{a for a in x if not a.endswith(".json")} for x in args[2:]]  # each part its own --json
+    assert json_less[1] - json_less[0] == {"model.scan_unroll=28"} and json_less[0] <= json_less[1]
+    assert [c[1] for c in calls] == ["XLA_FLAGS=--xla_keep=1"] * 4  # default autotuning: no level added
+
+
 def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
