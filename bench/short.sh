@@ -71,7 +71,7 @@
 #      launches against the scanned step's 7425, none of its 800 async memcpys (13.4 GB a step of
 #      remat residuals copied into their stacks), and 32.3 GiB of temporaries against 20.2 (the
 #      scanned step's 20.2 + 18.6 GiB of arguments is run 19's measured 38.9 GiB peak). Its compile
-#      took 2.8x the scanned one's there, so the part allows 330 s; no profile. Not in the default parts
+#      took 4.1x the scanned one's there (367 against 90 s), so the part allows 330 s; no profile. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
