@@ -141,3 +141,33 @@ def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
     np.testing.assert_allclose(np.asarray(out["attention"]), np.asarray(ref["attention"]), atol=1e-6)
     with pytest.raises(Exception, match="model.dit.scan_unroll must be an integer >= 1"):
         load_config("tiny", ["model.dit.scan_unroll=0"])
+
+
+def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
+    """The train step with the towers' and the DiT's scans unrolled (model.scan_unroll and
+    model.dit.scan_unroll >= depth, bench/short.sh's best_unrolled) is the scanned step: same
+    parameter layout, one AdamW step to the same parameters and metrics (fp32, <= 1e-5), and
+    no while loop over layers in its program."""
+    base = ["train.learning_rate=1e-5", "model.scan_layers=true", "model.remat=dots_attn"]
+    ps = MotionWeavePolicy(load_config("tiny", base))
+    pr = MotionWeavePolicy(load_config("tiny", [*base, "model.scan_unroll=64", "model.dit.scan_unroll=64"]))
+    params = scan.stack_layers(random_params(MotionWeavePolicy(load_config("tiny", base[:1]))))
+    batch = ps.fake_batch(ps.cfg.train.batch_size, seed=0)
+    mesh = shd.make_mesh(1, 1, jax.devices()[:1])
+    rng = jax.random.PRNGKey(1)
+    out = {}
+    for name, pol in (("scanned", ps), ("unrolled", pr)):
+        ts = training.make_train_step(pol, pol.cfg, mesh, RULES, FAST_CPU_COMPILE)
+        state = ts.init_from_params(params, rng)
+        loops = ts.step.lower(state, ts.shard(batch)).as_text().count("stablehlo.while")
+        new_state, metrics = ts.step(state, ts.shard(batch))
+        out[name] = loops, _host(new_state.params), {k: float(v) for k, v in metrics.items()}
+    (loops_s, params_s, met_s), (loops_r, params_r, met_r) = out["scanned"], out["unrolled"]
+    assert loops_s - loops_r == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
+    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
+        assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
+    assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)
+    moved = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), params_s, _host(params))
+    assert max(jax.tree_util.tree_leaves(moved)) > 1e-7  # the step moved the parameters
+    diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), params_s, params_r)
+    assert max(jax.tree_util.tree_leaves(diff)) <= 1e-5
