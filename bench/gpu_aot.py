@@ -21,8 +21,9 @@ That is the CPU-side check of the GPU profiles' copy counts (docs/PERFORMANCE.md
 each figure"): the profiled call's ``MemcpyD2D`` count against the copies counted here.
 
 Needs jax's CUDA plugin of the same version as jax (``pip install "jax[cuda13]==<jax version>"``;
-it loads its CUDA libraries from pip, and no driver is needed) and
-``JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1`` (the plugin's check asks the driver for versions).
+it loads its CUDA libraries from pip, and no driver is needed). ``main`` sets
+``JAX_PLATFORMS=cpu`` (the tracing runs on the host) and ``JAX_SKIP_CUDA_CONSTRAINTS_CHECK=1``
+(the plugin's start-up check asks a driver for versions) unless they are set.
 """
 
 from __future__ import annotations
@@ -83,9 +84,10 @@ def gpu_devices(target: str) -> list:
     os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
     from jax.experimental import topologies
 
+    config = target_config(target)
     try:
         topo = topologies.get_topology_desc(platform="cuda", topology_name="cuda",
-                                            target_config=target_config(target), topology="1x1x1")
+                                            target_config=config, topology="1x1x1")
     except Exception as e:  # no plugin, or one of another version
         import jax
 
@@ -374,7 +376,7 @@ def main(argv=None) -> int:
                    help="the train step, the policy call, or a 4-layer probe tower scanned and unrolled")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
     p.add_argument("--config", default="full", help="config name or path")
-    p.add_argument("--target", default="h100", help=f"one of {sorted(TARGETS)}")
+    p.add_argument("--target", default="h100", choices=sorted(TARGETS), help="the card to compile for")
     p.add_argument("--remat", default="dots_attn", help="step: the remat policy")
     p.add_argument("--batch", type=int, default=None, help="global batch (default: 16 for step, 1 for latency)")
     p.add_argument("--num-steps", type=int, default=10, help="latency: Euler steps")
@@ -386,6 +388,10 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=15)
     p.add_argument("--dump-dir", default=None, help="write the compiled HLO text here")
     a = p.parse_intermixed_args(argv)
+    # before jax starts its backends: the host runs the program's tracing, and the CUDA plugin,
+    # which has no GPU to check its libraries against, compiles
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    os.environ.setdefault("JAX_SKIP_CUDA_CONSTRAINTS_CHECK", "1")
     import jax
 
     devices = gpu_devices(a.target)
