@@ -11,8 +11,9 @@ step rather than per layer, with the bytes each writes, and whether its operand 
 saves, the stacked gradients) start as such a broadcast (jax's scan lowering,
 ``_empty_array``); where one broadcast is the initial value of several loop buffers, XLA must
 copy it into each but the first. A CPU compile shows what the program asks for; the GPU build's
-fusion and copy decisions are its own, so a figure here is a hypothesis for the GPU profile,
-which ``bench/xprof_summary.py`` groups by HLO instruction.
+fusion and copy decisions are its own. ``bench/gpu_aot.py`` compiles the same step for a GPU
+without one: that build makes none of these copies (docs/PERFORMANCE.md, "The GPU compile
+without a GPU"), so the figures here describe the CPU build only.
 """
 
 from __future__ import annotations
