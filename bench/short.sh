@@ -59,7 +59,9 @@
 #   0e. best_cast: part best with train.cast_params=bf16_kernels (the twenty-first
 #      session): the kernels cast to bfloat16 once per step, before the towers' scans, so each
 #      layer reads a bfloat16 slice instead of casting its float32 one in the forward and again
-#      in the rematerialised forward. ~80 s. Not in the default parts
+#      in the rematerialised forward. ~80 s. Not in the default parts. The deviceless GPU compile
+#      (bench/gpu_aot.py) has XLA copy those bfloat16 slices out by memcpy: 2292 async memcpys a
+#      step (24.4 GB) against part best's 800 (14.6 GB), for 1549 fewer cast fusions
 #   0f. best_optax: part best with optax's own scale_by_adam (TRAIN_STEP_ADAM=optax), the A/B of
 #      the twenty-second session's training.scale_by_adam_stored_mu, which part best now runs: its
 #      update reads the stored bfloat16 moment, so XLA no longer copies the 4.0 GB of moments at
@@ -71,7 +73,7 @@
 #      launches against the scanned step's 7425, none of its 800 async memcpys (13.4 GB a step of
 #      remat residuals copied into their stacks), and 32.3 GiB of temporaries against 20.2 (the
 #      scanned step's 20.2 + 18.6 GiB of arguments is run 19's measured 38.9 GiB peak). Its compile
-#      took 4.1x the scanned one's there (367 against 90 s), so the part allows 330 s; no profile. Not in the default parts
+#      took 249-367 s there against the scanned one's 90, so the part allows 330 s; no profile. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
