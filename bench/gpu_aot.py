@@ -10,8 +10,8 @@ specifications) instead of a GPU, and ``jit(...).lower(...).compile()`` runs XLA
 pipeline (fusion, layout, copy insertion, buffer assignment, scheduling, command buffers) for
 that card. Nothing runs, so no figure here is a time. There is no autotuning either: GEMM tile
 choices (and any fusion decision that depends on them) can differ from a compile on the card.
-cuDNN attention needs a cuDNN handle at compile time, so configs compiled here use XLA's
-attention unless the target has one (it has not, deviceless).
+cuDNN attention (``attention_impl=cudnn``) stays a custom call in the compiled program; its
+kernels are not built here.
 
 What it prints, from the compiled HLO text: for the entry computation and each while loop's body
 (with its trip count), the instructions that launch work on the card (fusions by kind,
