@@ -3,6 +3,7 @@
     python bench/gpu_aot.py step --config full --remat dots_attn --batch 16 train.mu_dtype=bfloat16
     python bench/gpu_aot.py latency --config full --batch 1 model.euler_unroll=true model.dit.scan_unroll=12
     python bench/gpu_aot.py step --config tiny --batch 2 --target h200 --dump-dir /tmp/hlo
+    python bench/gpu_aot.py probe --dump-dir tests/data      # the fixtures of tests/test_gpu_aot.py
 
 XLA's deviceless ahead-of-time compile: jax's CUDA plugin builds a topology from a target
 description (``--target``: the H100 SXM or the H200 written below, from their public
@@ -13,12 +14,16 @@ choices (and any fusion decision that depends on them) can differ from a compile
 cuDNN attention (``attention_impl=cudnn``) stays a custom call in the compiled program; its
 kernels are not built here.
 
-What it prints, from the compiled HLO text: for the entry computation and each while loop's body
-(with its trip count), the instructions that launch work on the card (fusions by kind,
-custom calls by target, copies), and the copies with what their operand is (a broadcast of
-zeros, a parameter, a dynamic slice, ...), the bytes each writes and how often it runs per call.
-That is the CPU-side check of the GPU profiles' copy counts (docs/PERFORMANCE.md, "What limits
-each figure"): the profiled call's ``MemcpyD2D`` count against the copies counted here.
+What it prints, from the compiled HLO text, per call of the program (each while loop's body
+counted as often as its trip count runs it): the instructions that launch work on the card
+(fusions by kind, custom calls by target, copies, async fusions); the while loops; the copies,
+by what their operand is (a parameter, a constant, a broadcast of zeros...); the async fusions,
+by the computation they run in and what they fuse, with the bytes they write (a fusion of a
+dynamic slice alone runs as a ``MemcpyD2D`` on the card; an in-place dynamic-update-slice writes
+only its update); and XLA's buffer assignment (arguments, outputs, temporaries). That is the
+CPU-side check of the GPU profiles' kernel and ``MemcpyD2D`` counts (docs/PERFORMANCE.md,
+"The GPU compile without a GPU"). ``probe`` compiles a 4-layer tower scanned and unrolled, the
+smallest case of the towers' weight-slice memcpys.
 
 Needs jax's CUDA plugin of the same version as jax (``pip install "jax[cuda13]==<jax version>"``;
 it loads its CUDA libraries from pip, and no driver is needed). ``main`` sets
