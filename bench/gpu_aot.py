@@ -45,6 +45,8 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from bench.hlo_copies import DTYPE_BYTES  # noqa: E402
+
 # Target descriptions (xla's GpuTargetConfigProto, text format), from the cards' public figures:
 # SM count, memory size and bandwidth, L2, clock, compute capability 9.0. XLA's cost models read
 # the bandwidth and SM count; the fusion and layout passes read the compute capability.
@@ -105,21 +107,9 @@ def gpu_devices(target: str) -> list:
 
 def compile_step(config: str, overrides: list[str], remat: str, batch: int, devices: list):
     """The sharded train step (``mw_jax.training``) compiled on abstract inputs for ``devices``."""
-    import jax
+    from bench.hlo_census import lower_step
 
-    from mw_jax import sharding as shd
-    from mw_jax import training
-    from mw_jax.config import load_config
-    from mw_jax.policy import MotionWeavePolicy
-
-    cfg = load_config(config, [*overrides, f"model.remat={remat}", f"train.batch_size={batch}"])
-    policy = MotionWeavePolicy(cfg)
-    mesh = shd.mesh_from_config(cfg.train, devices)
-    ts = training.make_train_step(policy, cfg, mesh)
-    batch_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    batch_shapes = jax.tree_util.tree_map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=batch_sharding), policy.fake_batch(batch, seed=0))
-    return ts.step.lower(ts.abstract_state(), batch_shapes).compile()
+    return lower_step(config, overrides, remat, batch, devices).compile()
 
 
 def compile_latency(config: str, overrides: list[str], batch: int, num_steps: int, param_dtype: str, devices: list):
@@ -172,8 +162,6 @@ def compile_probe(devices: list, unrolled: bool, layers: int = 4, dim: int = 256
 
 # ----------------------------------------------------------------------------- HLO text
 
-_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2, "s32": 4, "u32": 4,
-          "f32": 4, "s64": 8, "u64": 8, "f64": 8}
 _HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s*(?:\(.*\))?\s*->.*\{\s*$")
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = (.+?) (\w[\w\-]*)\((.*)$")
 _ARRAY = re.compile(r"\b(pred|[sufb]f?\d+|bf16)\[([\d,]*)\]")
@@ -182,7 +170,7 @@ _OPERAND = re.compile(r"%([\w.\-]+)")
 
 def _bytes(type_text: str) -> int:
     """Bytes of an HLO result type (a tuple's: the sum of its arrays)."""
-    return sum(_BYTES.get(dt, 4) * math.prod(int(d) for d in dims.split(",") if d)
+    return sum(DTYPE_BYTES.get(dt, 4) * math.prod(int(d) for d in dims.split(",") if d)
                for dt, dims in _ARRAY.findall(type_text))
 
 
@@ -335,6 +323,17 @@ def census(hlo_text: str) -> dict:
             "multipliers": mult}
 
 
+def _grouped(items: list[dict], key) -> tuple[int, float, list[str]]:
+    """Runs and MB written per call of ``items`` (``{"runs", "bytes"}``) in all, and a table row
+    ``| key... | runs | MB |`` per ``key(item)``, most bytes first."""
+    by = collections.defaultdict(lambda: [0, 0])
+    for it in items:
+        by[key(it)][0] += it["runs"]
+        by[key(it)][1] += it["runs"] * it["bytes"]
+    rows = [f"| {' | '.join(k)} | {n} | {b / 1e6:.1f} |" for k, (n, b) in sorted(by.items(), key=lambda kv: -kv[1][1])]
+    return sum(it["runs"] for it in items), sum(it["runs"] * it["bytes"] for it in items) / 1e6, rows
+
+
 def format_census(c: dict, top: int) -> str:
     out = []
     total = sum(c["launches"].values())
@@ -346,27 +345,16 @@ def format_census(c: dict, top: int) -> str:
     out.append("| body | in | trips | runs of the loop per call |\n|---|---|---:|---:|")
     for lp in c["loops"]:
         out.append(f"| {lp['body']} | {lp['in']} | {lp['trips']} | {lp['runs']} |")
-    by = collections.defaultdict(lambda: [0, 0])
-    for cp in c["copies"]:
-        where = "entry" if cp["computation"] == c["entry"] else "loop body"
-        by[(where, cp["operand"])][0] += cp["runs"]
-        by[(where, cp["operand"])][1] += cp["runs"] * cp["bytes"]
-    n = sum(cp["runs"] for cp in c["copies"])
-    mb = sum(cp["runs"] * cp["bytes"] for cp in c["copies"]) / 1e6
+    entry = c["entry"]
+    n, mb, rows = _grouped(c["copies"], lambda cp: ("entry" if cp["computation"] == entry else "loop body",
+                                                   cp["operand"]))
     out.append(f"\ncopies per call: {n}, {mb:.1f} MB written")
     out.append("| where | operand | copies per call | MB |\n|---|---|---:|---:|")
-    for (where, what), (k, b) in sorted(by.items(), key=lambda kv: -kv[1][1]):
-        out.append(f"| {where} | {what} | {k} | {b / 1e6:.1f} |")
-    by_async = collections.defaultdict(lambda: [0, 0])
-    for sl in c["async"]:
-        by_async[(sl["computation"], sl["fused"])][0] += sl["runs"]
-        by_async[(sl["computation"], sl["fused"])][1] += sl["runs"] * sl["bytes"]
-    n = sum(sl["runs"] for sl in c["async"])
-    mb = sum(sl["runs"] * sl["bytes"] for sl in c["async"]) / 1e6
+    out += rows
+    n, mb, rows = _grouped(c["async"], lambda sl: (sl["computation"], sl["fused"]))
     out.append(f"\nasync fusions per call (each a MemcpyD2D where it fuses only a slice): {n}, {mb:.1f} MB written")
     out.append("| computation | fused ops | per call | MB |\n|---|---|---:|---:|")
-    for (where, what), (k, b) in sorted(by_async.items(), key=lambda kv: -kv[1][1]):
-        out.append(f"| {where} | {what} | {k} | {b / 1e6:.1f} |")
+    out += rows
     out.append(f"\nlargest copies (bytes x runs), top {top}")
     out.append("| computation | copy | type | operand | runs | MB per call |\n|---|---|---|---|---:|---:|")
     for cp in sorted(c["copies"], key=lambda r: -r["bytes"] * r["runs"])[:top]:
@@ -402,11 +390,9 @@ def main(argv=None) -> int:
     devices = gpu_devices(a.target)
     batch = a.batch or (16 if a.program == "step" else 1)
     if a.adam == "optax":
-        import optax
+        from bench.train_step import use_optax_adam
 
-        from mw_jax import training
-
-        training.scale_by_adam_stored_mu = lambda mu_dtype: optax.scale_by_adam(mu_dtype=mu_dtype)
+        use_optax_adam()
     header = (f"target {TARGETS[a.target][0]} (deviceless, no autotuning); jax {jax.__version__}")
     if a.program == "probe":
         for variant in ("scanned", "unrolled"):

@@ -81,9 +81,10 @@ def lower_step_text(config: str, overrides: list[str], remat: str, batch: int) -
     return lower_step(config, [*overrides, "model.scan_layers=False"], remat, batch).as_text()
 
 
-def lower_step(config: str, overrides: list[str], remat: str, batch: int):
+def lower_step(config: str, overrides: list[str], remat: str, batch: int, devices=None):
     """The sharded train step of ``mw_jax.training`` lowered on abstract inputs (``jax.stages.Lowered``)
-    for one remat policy and global batch; nothing is allocated."""
+    for one remat policy and global batch, on ``devices`` (default: this process's); nothing is
+    allocated."""
     import jax
 
     from mw_jax import sharding as shd
@@ -93,7 +94,7 @@ def lower_step(config: str, overrides: list[str], remat: str, batch: int):
 
     cfg = load_config(config, [*overrides, f"model.remat={remat}", f"train.batch_size={batch}"])
     policy = MotionWeavePolicy(cfg)
-    ts = training.make_train_step(policy, cfg, shd.mesh_from_config(cfg.train))
+    ts = training.make_train_step(policy, cfg, shd.mesh_from_config(cfg.train, devices))
     batch_shapes = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
                                           policy.fake_batch(batch, seed=0))
     return ts.step.lower(ts.abstract_state(), batch_shapes)

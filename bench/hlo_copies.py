@@ -28,7 +28,8 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s32": 4, "u32": 4, "f32": 4, "s64": 8, "f64": 8}
+DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2, "s32": 4, "u32": 4,
+               "f32": 4, "s64": 8, "u64": 8, "f64": 8}  # bytes per element of an HLO element type
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+) = (\w+)\[([\d,]*)\]\S* (\w[\w\-]*)\(([^)]*)\)")
 
 
@@ -54,7 +55,7 @@ def entry_copies(hlo_text: str) -> list[dict]:
         op_code, named_broadcast = produced_by.get(operand, ("", False))
         rows.append({
             "name": name, "type": f"{dtype}[{dims}]", "operand": operand,
-            "bytes": _BYTES.get(dtype, 4) * math.prod(int(d) for d in dims.split(",") if d),
+            "bytes": DTYPE_BYTES.get(dtype, 4) * math.prod(int(d) for d in dims.split(",") if d),
             "of_broadcast": op_code == "broadcast" or named_broadcast,
         })
     return sorted(rows, key=lambda r: -r["bytes"])

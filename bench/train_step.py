@@ -180,6 +180,17 @@ _T0 = time.perf_counter()
 PHASE_TAG = "[train_step child] "
 
 
+def use_optax_adam() -> None:
+    """The A/B of bench/short.sh's part best_optax: ``train.mu_dtype`` other than float32 builds
+    optax's own ``scale_by_adam``, whose update reads the float32 moment, in place of
+    ``training.scale_by_adam_stored_mu`` (which reads the stored one), for this process."""
+    import optax
+
+    from mw_jax import training
+
+    training.scale_by_adam_stored_mu = lambda mu_dtype: optax.scale_by_adam(mu_dtype=mu_dtype)
+
+
 def phase(msg: str) -> None:
     """One progress line on stderr (the parent streams it live and names the last one on a timeout)."""
     print(f"{PHASE_TAG}{time.perf_counter() - _T0:7.1f}s {msg}", file=sys.stderr, flush=True)
@@ -203,10 +214,7 @@ def run_child(args) -> dict:
               "platform": device.platform, "num_devices": jax.device_count(), "dtype": cfg.model.dtype,
               "mu_dtype": cfg.train.mu_dtype, "cast_params": cfg.train.cast_params}
     if cfg.train.mu_dtype != "float32" and os.environ.get("TRAIN_STEP_ADAM") == "optax":
-        # the A/B of bench/short.sh's part best_optax: optax's own scale_by_adam, whose update reads
-        # the float32 moment (mw_jax's reads the stored one; training.scale_by_adam_stored_mu)
-        import optax
-        training.scale_by_adam_stored_mu = lambda mu_dtype: optax.scale_by_adam(mu_dtype=mu_dtype)
+        use_optax_adam()
         result["adam"] = "optax.scale_by_adam"
     policy = MotionWeavePolicy(cfg)
     mesh = shd.mesh_from_config(cfg.train)
