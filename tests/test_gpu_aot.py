@@ -96,8 +96,10 @@ def test_target_config_text_and_an_unknown_target():
 
 
 def _has_cuda_plugin() -> bool:
-    return any(importlib.util.find_spec(f"jax_plugins.{m}") is not None for m in ("xla_cuda13", "xla_cuda12")) \
-        if importlib.util.find_spec("jax_plugins") is not None else False
+    try:
+        return any(importlib.util.find_spec(f"jax_plugins.{m}") for m in ("xla_cuda13", "xla_cuda12"))
+    except ModuleNotFoundError:  # no jax_plugins package at all
+        return False
 
 
 @pytest.mark.skipif(not _has_cuda_plugin(), reason="jax's CUDA plugin is not installed (pip install 'jax[cuda13]')")
