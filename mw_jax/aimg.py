@@ -30,6 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mw_jax.activations import gelu_exact
 from mw_jax.config import AIMGConfig
 
 
@@ -56,7 +57,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = nn.Dense(self.hidden, dtype=self.dtype, name="fc1")(x)
-        x = nn.gelu(x, approximate=False)
+        x = gelu_exact(x)
         init = nn.initializers.zeros if self.zero_init_out else nn.initializers.lecun_normal()
         return nn.Dense(self.out, dtype=self.dtype, kernel_init=init, name="fc2")(x)
 

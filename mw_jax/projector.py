@@ -14,9 +14,9 @@ from __future__ import annotations
 from typing import Any
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
+from mw_jax.activations import gelu_exact
 from mw_jax.config import ModelConfig
 from mw_jax.vision import LayerNorm, dense
 
@@ -53,5 +53,5 @@ class Projector(nn.Module):
         d = self.cfg.decoder.hidden_size
         x = LayerNorm(self.cfg.projector.layer_norm_eps, self.dtype, name="layer_norm")(x)
         x = dense(d, self.dtype, "linear_1")(x)
-        x = jax.nn.gelu(x, approximate=False)
+        x = gelu_exact(x)
         return dense(d, self.dtype, "linear_2")(x)

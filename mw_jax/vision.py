@@ -35,6 +35,7 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 
+from mw_jax.activations import gelu_exact
 from mw_jax.attention import ATTENTION_OUT, name_attention_out
 from mw_jax.config import REMAT_POLICIES, VisionConfig
 from mw_jax.sharding import constrain
@@ -283,7 +284,7 @@ class VisionMLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         x = dense(self.cfg.mlp_dim, self.dtype, "fc1")(x)
-        x = jax.nn.gelu(x, approximate=False)
+        x = gelu_exact(x)
         return dense(self.cfg.hidden_size, self.dtype, "fc2")(x)
 
 
