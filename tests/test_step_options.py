@@ -7,7 +7,12 @@ the compile time): today's defaults (remat none, no cast) and both options at on
 cast_params bf16_kernels). They agree bit for bit, which neither option could reach by a compensating
 error of the other: remat only changes what is recomputed, and the early cast produces the same
 bfloat16 values the modules would make. (One compile per option on its own would add ~7 s on 2 CPU
-cores; both comparisons were exact when run separately.)
+cores; both comparisons were exact when run separately.) Both compile with XLA's
+``xla_allow_excess_precision`` off: by default XLA may skip a bfloat16 rounding where it fuses,
+and where it does depends on the program, so two programs of the same math need not round alike.
+With the closed-form GELU backward (mw_jax.activations) remat dots_attn alone then differs in the
+ViT's gradients at ~1e-11; with every rounding kept, remat dots_attn, the cast and the DiT's
+full remat each match the defaults bit for bit (checked one at a time, twenty-fifth session).
 """
 
 import jax
@@ -25,6 +30,7 @@ from mw_jax.policy import MotionWeavePolicy
 from mw_jax.sharding import path_name
 
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
+EXACT_CPU_COMPILE = {**FAST_CPU_COMPILE, "xla_allow_excess_precision": False}  # every bf16 rounding kept
 BF16_SCANNED = ["model.dtype=bfloat16", "model.scan_layers=true"]
 BF16 = np.dtype(jnp.bfloat16)
 
@@ -223,7 +229,7 @@ def test_dots_attn_and_cast_params_keep_loss_and_gradients():
         policy = MotionWeavePolicy(cfg)
         if params is None:
             params, batch = _random_params(policy), _batch(policy)
-        grad_fn = jax.jit(training.make_grad_fn(policy, cfg), compiler_options=FAST_CPU_COMPILE)
+        grad_fn = jax.jit(training.make_grad_fn(policy, cfg), compiler_options=EXACT_CPU_COMPILE)
         results[name] = jax.device_get(grad_fn(params, batch, jax.random.PRNGKey(3)))
     (loss, _), grads = results["defaults"]
     (loss2, _), grads2 = results["dots_attn+cast"]
