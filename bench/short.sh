@@ -73,7 +73,11 @@
 #      launches against the scanned step's 7425, none of its 800 async memcpys (13.4 GB a step of
 #      remat residuals copied into their stacks), and 32.3 GiB of temporaries against 20.2 (the
 #      scanned step's 20.2 + 18.6 GiB of arguments is run 19's measured 38.9 GiB peak). Its compile
-#      took 249-367 s there against the scanned one's 90, so the part allows 330 s; no profile. Not in the default parts
+#      took 249-367 s there against the scanned one's 90, so the part allows 330 s; no profile. By
+#      bench/hlo_traffic.py on those compiles (twenty-fifth session) it moves 263.8 GB a step through
+#      HBM against the scanned step's 379.2, with the closed-form GELU backward of 98d15cc, which
+#      also brings its temporaries to 26.3 GiB. Not in the default parts; SHORT_PARTS="best
+#      best_unrolled" is the A/B on one machine
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
