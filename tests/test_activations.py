@@ -1,4 +1,6 @@
-"""mw_jax.activations.gelu_exact: jax.nn.gelu's forward, a closed-form backward."""
+"""mw_jax.activations.gelu_exact: the erf GELU in float32, a closed-form backward."""
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -12,11 +14,35 @@ def _autodiff_gelu(x):
     return jax.nn.gelu(x, approximate=False)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16])
-def test_forward_is_jax_gelu_bit_for_bit(dtype):
-    x = jax.random.normal(jax.random.key(0), (4, 33, 64), jnp.float32).astype(dtype) * 3
-    np.testing.assert_array_equal(np.asarray(jax.jit(gelu_exact)(x), np.float32),
-                                  np.asarray(jax.jit(_autodiff_gelu)(x), np.float32))
+def _gelu_float64(x):
+    x = np.asarray(x, np.float64)
+    return x * 0.5 * (1.0 + np.vectorize(math.erf)(x / math.sqrt(2.0)))
+
+
+def test_forward_matches_jax_gelu_and_float64_in_float32():
+    x = jnp.linspace(-9.0, 9.0, 4001, dtype=jnp.float32)
+    ours = np.asarray(jax.jit(gelu_exact)(x))
+    assert ours.dtype == np.float32
+    # 1 + erf loses the tail's relative accuracy (x < -4: |gelu| < 1e-4), not its absolute
+    np.testing.assert_allclose(ours, _gelu_float64(x), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ours, np.asarray(jax.jit(_autodiff_gelu)(x)), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(gelu_exact(jnp.array([0.0, 9.0, -9.0])), [0.0, 9.0, 0.0])  # in float32
+
+
+def test_bfloat16_forward_rounds_once_and_is_closer_than_jax_gelu():
+    """In bfloat16 the output is the float32 GELU of the bf16 input rounded once: within half a
+    bf16 step of float64 (and the float32 error), and no further from it on average than
+    jax.nn.gelu's bf16 output (which rounds inside its erfc)."""
+    x = (jax.random.normal(jax.random.key(0), (4, 33, 64), jnp.float32) * 3).astype(jnp.bfloat16)
+    ours = jax.jit(gelu_exact)(x)
+    assert ours.dtype == jnp.bfloat16
+    ref = np.asarray(jax.jit(_autodiff_gelu)(x), np.float32)
+    exact = _gelu_float64(np.asarray(x, np.float32))
+    np.testing.assert_array_equal(np.asarray(ours, np.float32),
+                                  np.asarray(gelu_exact(x.astype(jnp.float32)).astype(jnp.bfloat16), np.float32))
+    half_ulp = 2.0 ** (np.floor(np.log2(np.maximum(np.abs(exact), 1e-30))) - 8)
+    assert np.all(np.abs(np.asarray(ours, np.float32) - exact) <= half_ulp * 1.01 + 1e-6)
+    assert np.mean(np.abs(np.asarray(ours, np.float32) - exact)) <= np.mean(np.abs(ref - exact))
 
 
 def test_gradient_matches_autodiff_in_float32():
