@@ -1,9 +1,15 @@
 """Multi-head attention shared by the action-side modules (HRC, DiT).
 
-  MultiHeadAttention(width, num_heads)(x_q (B, Lq, Dq), x_kv (B, Lk, Dk), mask=None)
+  MultiHeadAttention(width, num_heads)(x_q (B, Lq, Dq), x_kv (B, Lk, Dk) or None, mask=None)
     -> (B, Lq, width)
 q/k/v/out are Linear layers with bias; scores are computed in float32. ``mask`` is a
-bool (B, Lq, Lk) (True = attend) or None.
+bool (B, Lq, Lk) (True = attend) or None. ``x_kv=None`` is self-attention (x_kv = x_q): the
+three projections are then one product with the kernels side by side, (Dq, 3, H, Dh), which
+on a GPU is one GEMM and one bias kernel where three projections leave three bias kernels
+(the params are the same three, created as ``nn.DenseGeneral`` creates them).
+``implementation`` ("xla" or "cudnn"; self-attention without a mask only) routes the product
+through ``jax.nn.dot_product_attention`` (:func:`mw_jax.vision.self_attention`, which pads an
+odd length for cuDNN); None is :func:`attend`.
 
 Also :data:`ATTENTION_OUT`, the ``checkpoint_name`` of the output of every unfused attention
 in the model (``attend`` here, i.e. the DiT's and HRC's; the decoder's; the ViT's XLA path),
@@ -46,21 +52,60 @@ def attend(q, k, v, mask=None):
     return name_attention_out(jnp.einsum("bhqk,bkhd->bqhd", probs, v))
 
 
+class ProjectionParams(nn.Module):
+    """The params of ``nn.DenseGeneral((heads, head_dim))`` over a (..., width) input, created
+    as DenseGeneral creates them (same names, shapes and initialisers, so the same values from
+    the same key), returned instead of applied: kernel (width, heads, head_dim), bias (heads,
+    head_dim)."""
+
+    heads: int
+    head_dim: int
+
+    @nn.compact
+    def __call__(self, width: int):
+        f = self.heads * self.head_dim
+        kernel = self.param("kernel", lambda k, s, d=jnp.float32: nn.initializers.lecun_normal()(k, (width, f), d)
+                            .reshape(s), (width, self.heads, self.head_dim))
+        bias = self.param("bias", lambda k, s, d=jnp.float32: nn.initializers.zeros(k, (f,), d).reshape(s),
+                          (self.heads, self.head_dim))
+        return kernel, bias
+
+
 class MultiHeadAttention(nn.Module):
     width: int
     num_heads: int
     dtype: Any = jnp.float32
     out_features: int | None = None
     zero_init_out: bool = False
+    implementation: str | None = None
 
     @nn.compact
-    def __call__(self, x_q, x_kv, mask=None):
+    def __call__(self, x_q, x_kv=None, mask=None):
         h, dh = self.num_heads, self.width // self.num_heads
-        dense = lambda name: nn.DenseGeneral((h, dh), dtype=self.dtype, name=name)  # noqa: E731
-        q = dense("query")(x_q)
-        k = dense("key")(x_kv)
-        v = dense("value")(x_kv)
-        o = attend(q, k, v, mask)
+        if x_kv is None:  # self-attention: one product with the three kernels side by side
+            kb = [ProjectionParams(h, dh, name=n)(x_q.shape[-1]) for n in ("query", "key", "value")]
+            # each leaf cast, then stacked: a leaf used only through its cast is one that
+            # train.cast_params=bf16_kernels casts once per step (mw_jax.param_cast)
+            kernel = jnp.stack([k_.astype(self.dtype) for k_, _ in kb], axis=1)  # (W, 3, H, Dh)
+            bias = jnp.stack([b_.astype(self.dtype) for _, b_ in kb])  # (3, H, Dh)
+            qkv = jnp.einsum("...w,wthd->...thd", x_q.astype(self.dtype), kernel) + bias
+            q, k, v = (qkv[..., i, :, :] for i in range(3))
+        else:
+            dense = lambda name: nn.DenseGeneral((h, dh), dtype=self.dtype, name=name)  # noqa: E731
+            q = dense("query")(x_q)
+            k = dense("key")(x_kv)
+            v = dense("value")(x_kv)
+        if self.implementation is None:
+            o = attend(q, k, v, mask)
+        else:
+            if mask is not None or x_kv is not None:
+                raise ValueError(f"MultiHeadAttention(implementation={self.implementation!r}) is for "
+                                 "self-attention (x_kv=None) without a mask; got "
+                                 f"x_kv {'set' if x_kv is not None else 'None'}, "
+                                 f"mask {'set' if mask is not None else 'None'}")
+            from mw_jax.vision import self_attention  # (vision imports this module)
+
+            o = self_attention(q, k, v, 1.0 / math.sqrt(dh), self.implementation)
         init = nn.initializers.zeros if self.zero_init_out else nn.initializers.lecun_normal()
         return nn.DenseGeneral(self.out_features or self.width, axis=(-2, -1), dtype=self.dtype,
                                kernel_init=init, name="out")(o)

@@ -153,6 +153,12 @@ class DiTConfig:
     scan_unroll: int = 1
     # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
     remat: str = "inherit"
+    # the blocks' self-attention kernel: None = the XLA einsum-softmax-einsum
+    # (mw_jax.attention.attend), "xla" or "cudnn" through jax.nn.dot_product_attention
+    # (mw_jax.vision.self_attention; "cudnn" is the fused kernel, bf16/fp16 only: one launch
+    # in place of three in each block of each sampling step). Cross-attention
+    # (condition="cross") stays on attend. Same params either way.
+    attention_impl: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -328,7 +334,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"model.dit.condition must be prefix, add or cross, got {m.dit.condition!r}")
     if m.dit.condition == "add" and m.aimg.num_queries != m.action_horizon:
         raise ConfigError("model.dit.condition='add' needs model.aimg.num_queries == model.action_horizon")
-    for tower, impls in (("vision", ("xla", "cudnn", "pallas")), ("decoder", ("xla", "cudnn"))):
+    for tower, impls in (("vision", ("xla", "cudnn", "pallas")), ("decoder", ("xla", "cudnn")),
+                         ("dit", ("xla", "cudnn"))):
         impl = getattr(m, tower).attention_impl
         if impl is not None and impl not in impls:
             names = ", ".join(repr(i) for i in impls[:-1]) + f" or {impls[-1]!r}"

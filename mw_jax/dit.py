@@ -25,6 +25,7 @@ import math
 from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
 from mw_jax.attention import MultiHeadAttention
@@ -39,6 +40,20 @@ def timestep_sinusoid(tau, dim: int = 256, scale: float = 1000.0):
     freqs = jnp.exp(-math.log(10_000.0) * jnp.arange(half, dtype=jnp.float32) / half)
     args = scale * tau.astype(jnp.float32)[..., None] * freqs
     return jnp.concatenate([jnp.cos(args), jnp.sin(args)], axis=-1)
+
+
+def layer_norm(x, eps: float = 1e-6):
+    """x (..., W) -> (..., W) float32: LayerNorm over the last axis without scale or bias
+    (flax's ``nn.LayerNorm(use_scale=False, use_bias=False)``, which has no params either).
+
+    Two-pass: the variance is that of the centred x, not flax's E[x^2] - E[x]^2. On a GPU XLA
+    then fuses the statistics, the normalisation and the adaLN modulation that follows into one
+    Triton normalisation kernel, where flax's form compiles to a reduction and an elementwise
+    kernel: in the ten-step sampler at batch 1 (H200 deviceless compile, bench/gpu_aot.py) 3 of
+    a block's ~17 launches, 360 a call (docs/PERFORMANCE.md, "The DiT's launches")."""
+    x = x.astype(jnp.float32)
+    xc = x - jnp.mean(x, axis=-1, keepdims=True)
+    return xc * jax.lax.rsqrt(jnp.mean(xc * xc, axis=-1, keepdims=True) + eps)
 
 
 def modulate(x, shift, scale):
@@ -70,21 +85,21 @@ class DiTBlock(nn.Module):
     mlp_ratio: int
     cross: bool = False
     dtype: Any = jnp.float32
+    attention_impl: str | None = None  # DiTConfig.attention_impl
 
     @nn.compact
     def __call__(self, x, mods, ctx=None):
         W = self.width
         shift1, scale1, gate1, shift2, scale2, gate2 = jnp.split(mods, 6, axis=-1)
-        ln = lambda name: nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,  # noqa: E731
-                                       dtype=jnp.float32, name=name)
-        h = modulate(ln("norm1")(x), shift1, scale1).astype(self.dtype)
-        h = MultiHeadAttention(W, self.num_heads, self.dtype, name="attn")(h, h)
+        h = modulate(layer_norm(x), shift1, scale1).astype(self.dtype)
+        h = MultiHeadAttention(W, self.num_heads, self.dtype, implementation=self.attention_impl,
+                               name="attn")(h)
         x = x + gate1[:, None] * h.astype(jnp.float32)
         if self.cross:
             h = nn.LayerNorm(epsilon=1e-6, dtype=jnp.float32, name="norm_cross")(x).astype(self.dtype)
             x = x + MultiHeadAttention(W, self.num_heads, self.dtype, zero_init_out=True,
                                        name="cross_attn")(h, ctx).astype(jnp.float32)
-        h = modulate(ln("norm2")(x), shift2, scale2).astype(self.dtype)
+        h = modulate(layer_norm(x), shift2, scale2).astype(self.dtype)
         h = nn.Dense(self.mlp_ratio * W, dtype=self.dtype, name="fc1")(h)
         h = nn.Dense(W, dtype=self.dtype, name="fc2")(nn.gelu(h, approximate=True))
         return x + gate2[:, None] * h.astype(jnp.float32)
@@ -137,7 +152,7 @@ class ActionDiT(nn.Module):
             x = x + ctx.reshape(B, -1, H, W).sum(axis=1)  # [A'; M] both add per horizon
 
         cross_ctx = ctx.astype(self.dtype) if c_.condition == "cross" else None
-        block_args = (W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype)
+        block_args = (W, c_.num_heads, c_.mlp_ratio, c_.condition == "cross", self.dtype, c_.attention_impl)
         mods = cond["blocks"]  # (depth, B, 6W)
         if self.scan:
             from mw_jax.scan import scanned_blocks
@@ -153,8 +168,7 @@ class ActionDiT(nn.Module):
 
         x = x[:, -H:]
         shift, scale = jnp.split(cond["final"], 2, axis=-1)
-        x = modulate(nn.LayerNorm(epsilon=1e-6, use_scale=False, use_bias=False,
-                                  dtype=jnp.float32, name="final_norm")(x), shift, scale)
+        x = modulate(layer_norm(x), shift, scale)
         return nn.Dense(self.action_dim, dtype=jnp.float32, kernel_init=nn.initializers.zeros,
                         name="action_out")(x)
 
