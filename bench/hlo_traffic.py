@@ -15,10 +15,11 @@ trip count runs it):
   update's bytes).
 
 It groups them by class (matmul, attention, Triton normalisation/softmax fusions, other fusions,
-async memcpys, copies), by model component and pass (from each instruction's ``op_name``: the
-vision tower, the decoder, the DiT, AIMG, HRC, the loss; forward ``jvp(...)``, backward
-``transpose(jvp(...))``; the rest is the optimizer and the gradient norm), and lists the largest
-kernels. ``ms at bandwidth`` is bytes / bandwidth: the least time a kernel that only streams its
+async memcpys, copies); by model component and pass, every class (the launches each part of the
+model makes, e.g. the DiT's in the sampler); and by component, pass and class outside the
+matmuls. Components and passes come from each instruction's ``op_name``: the vision tower, the
+decoder, the DiT, AIMG, HRC, the loss; forward ``jvp(...)``, backward ``transpose(jvp(...))``;
+the rest is the optimizer and the gradient norm. Last, the largest kernels. ``ms at bandwidth`` is bytes / bandwidth: the least time a kernel that only streams its
 bytes can take. For the non-matmul kernels that is the bound that matters; matmuls and attention
 are bound by their FLOPs instead (bench/flops.py). Operands that a fusion reads more than once,
 or caches in L2, make the real traffic differ; this counts each operand once.
@@ -176,6 +177,8 @@ def format_traffic(rows: list[dict], bandwidth: float, top: int) -> str:
            f"({total / bandwidth * 1e3:.1f} ms at {bandwidth / 1e12:.2f} TB/s); outside matmuls, attention "
            f"and convolutions: {other_b / 1e9:.1f} GB, {other_b / bandwidth * 1e3:.1f} ms", ""]
     out += _table(rows, lambda r: (r["class"],), bandwidth, "class")
+    out.append("")
+    out += _table(rows, lambda r: (r["component"], r["pass"]), bandwidth, "component | pass (every class)")
     out.append("")
     out += _table(other, lambda r: (r["component"], r["pass"], r["class"]), bandwidth, "component | pass | class")
     out.append(f"\nlargest kernels outside matmuls, attention and convolutions (bytes x runs), top {top}")

@@ -87,6 +87,10 @@ def test_report_and_its_refusal(capsys, tmp_path):
     assert hlo_traffic.main([str(DATA / "probe_scanned_h100.hlo.txt"), "--bandwidth", "1e12"]) == 0
     out = capsys.readouterr().out
     assert "HBM traffic per call:" in out and "| async memcpy | 8 |" in out
+    # the probe has no model component: every launch is "other", and the per-component table,
+    # which counts every class, has them all
+    total = int(out.split(" launches")[0].rsplit(" in ", 1)[1])
+    assert f"| other | - | {total} |" in out
     missing = tmp_path / "nothing.hlo.txt"
     with pytest.raises(SystemExit):
         hlo_traffic.main([str(missing)])
