@@ -82,6 +82,12 @@
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
 #      590 MemcpyD2D of run 19's profile. 3-call profile. Not in the default parts
+#   0i. best_latency_dit_cudnn: part best_latency_unrolled with cuDNN's fused attention in the DiT's
+#      blocks too (model.dit.attention_impl=cudnn, twenty-sixth session). With the DiT's two-pass
+#      LayerNorm and one q/k/v product (both now the model's, no setting) the deviceless H200
+#      compile of the ten DiT steps alone launches 1281 kernels a call at batch 1 against 2155
+#      before (docs/PERFORMANCE.md, "The DiT's launches"). 3-call profile. Not in the default parts;
+#      SHORT_PARTS="best_latency_dit_cudnn best_latency" puts it beside the scanned-tower policy
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
 # docs/PERFORMANCE_LOG.md, ninth session);
 # unscanned did not compile within 120 s, so its timeout is SHORT_UNSCANNED_TIMEOUT (default 300).
@@ -197,6 +203,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \
         $(trace_args latency_best_unrolled) $BEST_LATENCY model.scan_unroll=28 ;;
+    best_latency_dit_cudnn)  # part best_latency_unrolled with the DiT's attention on cuDNN too
+      part latency_best_dit_cudnn 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
+        --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_dit_cudnn.json" \
+        $(trace_args latency_best_dit_cudnn) $BEST_LATENCY model.scan_unroll=28 model.dit.attention_impl=cudnn ;;
     best_cast)  # the fastest step of run 19 with the kernels cast to bfloat16 once per step, outside the scans
       part train_step_best_cast 150 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --timeout 145 $BEST_STEP train.cast_params=bf16_kernels ;;

@@ -156,6 +156,14 @@ def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     assert [c[1] for c in calls] == ["XLA_FLAGS=--xla_keep=1"] * 4  # default autotuning: no level added
 
 
+def test_short_dit_cudnn_part_is_the_unrolled_policy_with_the_dits_cudnn_attention(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best_latency_unrolled best_latency_dit_cudnn")
+    assert scripts == ["bench/policy_latency.py"] * 2
+    args = [{a for a in line.split("\t")[0].split() if not a.endswith(".json")}
+            for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert args[1] - args[0] == {"model.dit.attention_impl=cudnn"} and args[0] <= args[1]
+
+
 def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
