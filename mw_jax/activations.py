@@ -14,8 +14,8 @@ computed in float32 from the saved input and cast back to its dtype.
   ViT's bias add and that GELU are two kernels and a (B, T, F) tensor between them; ``erf`` is
   one rational polynomial, and the bias add and the GELU become one kernel (one launch and one
   (B, T, F) round trip less per ViT layer, forward and rematerialised forward alike;
-  docs/PERFORMANCE.md, "The DiT's launches"). In bfloat16 it is the more accurate of the two,
-  as it rounds once (tests/test_activations.py).
+  docs/PERFORMANCE.md, "The DiT's launches, and the GELU's forward"). In bfloat16 it is the
+  more accurate of the two, as it rounds once (tests/test_activations.py).
 - Autodiff of ``jax.nn.gelu`` differentiates ``x * erfc(-x / sqrt 2) / 2`` term by term in the
   input's dtype; on an H200 that backward keeps the ``erfc`` term and the scaled input as two
   extra (B, T, F) tensors between two fusions. The closed form is one fusion that reads the

@@ -50,7 +50,8 @@ def layer_norm(x, eps: float = 1e-6):
     then fuses the statistics, the normalisation and the adaLN modulation that follows into one
     Triton normalisation kernel, where flax's form compiles to a reduction and an elementwise
     kernel: in the ten-step sampler at batch 1 (H200 deviceless compile, bench/gpu_aot.py) 3 of
-    a block's ~17 launches, 360 a call (docs/PERFORMANCE.md, "The DiT's launches")."""
+    a block's ~17 launches, 360 a call (docs/PERFORMANCE.md, "The DiT's launches, and the
+    GELU's forward")."""
     x = x.astype(jnp.float32)
     xc = x - jnp.mean(x, axis=-1, keepdims=True)
     return xc * jax.lax.rsqrt(jnp.mean(xc * xc, axis=-1, keepdims=True) + eps)
