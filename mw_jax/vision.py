@@ -137,6 +137,36 @@ def dense(features: int, dtype, name: str, use_bias: bool = True) -> nn.Dense:
                     kernel_init=nn.initializers.normal(INIT_STD), name=name)
 
 
+class DenseParams(nn.Module):
+    """The params of :func:`dense` (``nn.Dense(features)`` over a (..., width) input), created as
+    nn.Dense creates them (same names, shapes and initialisers, so the same values from the
+    same key), returned instead of applied: kernel (width, features) and bias (features,) or None."""
+
+    features: int
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, width: int):
+        kernel = self.param("kernel", nn.initializers.normal(INIT_STD), (width, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
+        return kernel, bias
+
+
+def fused_projections(x, names, features: int, dtype, use_bias: bool = True):
+    """Several :func:`dense` projections of one x (..., width), as one product with their
+    kernels side by side: x -> tuple of (..., features), one per name, each with the params
+    ``dense(features, dtype, name, use_bias)`` would have. On a GPU the product is one GEMM
+    and one bias kernel, where separate projections leave XLA's merged GEMM and a bias kernel
+    each. Each leaf is cast to ``dtype`` before it is concatenated, so it stays a leaf used only
+    through its cast (``train.cast_params=bf16_kernels``, mw_jax.param_cast)."""
+    kb = [DenseParams(features, use_bias, name=n)(x.shape[-1]) for n in names]
+    kernel = jnp.concatenate([k.astype(dtype) for k, _ in kb], axis=1)
+    y = jnp.einsum("...w,wf->...f", x.astype(dtype), kernel)
+    if use_bias:
+        y = y + jnp.concatenate([b.astype(dtype) for _, b in kb])
+    return tuple(jnp.split(y, len(names), axis=-1))
+
+
 class RMSNorm(nn.Module):
     """x * rsqrt(mean(x^2) + eps) in float32, cast back to the input dtype, times ``scale``.
 
@@ -264,9 +294,7 @@ class VisionAttention(nn.Module):
     def __call__(self, x):
         c, h = self.cfg.hidden_size, self.cfg.num_heads
         b, t, _ = x.shape
-        q = dense(c, self.dtype, "q_proj", self.cfg.qkv_bias)(x)
-        k = dense(c, self.dtype, "k_proj", self.cfg.qkv_bias)(x)
-        v = dense(c, self.dtype, "v_proj", self.cfg.qkv_bias)(x)
+        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), c, self.dtype, self.cfg.qkv_bias)
         if self.cfg.use_qk_norm:
             q = RMSNorm(1e-6, name="q_norm")(q)
             k = RMSNorm(1e-6, name="k_norm")(k)

@@ -201,3 +201,32 @@ def test_cudnn_tower_is_padded_once_not_in_every_layer(monkeypatch):
         grad = jax.grad(lambda p, x: jnp.sum(jnp.square(vit.apply(p, x).astype(jnp.float32))))
         counts[pad_odd] = _pads_in_scan_bodies(jax.make_jaxpr(grad)(params, x).jaxpr)
     assert counts[None] == 0 and counts[False] >= 3, counts
+
+
+@pytest.mark.parametrize("use_bias", [True, False])
+def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias):
+    """The ViT's q/k/v as one product (mw_jax.vision.fused_projections): the params nn.Dense
+    would create (names, shapes, the same values from the same key) and its outputs, with
+    non-zero biases."""
+    import flax.linen as nn
+
+    from mw_jax.vision import dense, fused_projections
+
+    class Fused(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), 24, jnp.float32, use_bias)
+
+    class Three(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return tuple(dense(24, jnp.float32, n, use_bias)(x) for n in ("q_proj", "k_proj", "v_proj"))
+
+    x = jax.random.normal(jax.random.key(1), (2, 5, 16))
+    pf, p3 = Fused().init(jax.random.key(0), x), Three().init(jax.random.key(0), x)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, pf, p3)  # same tree and values, or it raises
+    assert set(pf["params"]) == {"q_proj", "k_proj", "v_proj"}
+    assert ("bias" in pf["params"]["q_proj"]) == use_bias
+    params = jax.tree_util.tree_map(lambda a: a + 0.1 * jax.random.normal(jax.random.key(2), a.shape), pf)
+    for a, b in zip(Fused().apply(params, x), Three().apply(params, x)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
