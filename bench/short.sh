@@ -86,7 +86,8 @@
 #      blocks too (model.dit.attention_impl=cudnn, twenty-sixth session). With the DiT's two-pass
 #      LayerNorm and one q/k/v product (both now the model's, no setting) the deviceless H200
 #      compile of the ten DiT steps alone launches 1281 kernels a call at batch 1 against 2155
-#      before (docs/PERFORMANCE.md, "The DiT's launches"). 3-call profile. Not in the default parts;
+#      before, and the whole call 1964 against 2911 (docs/PERFORMANCE.md, "The DiT's launches, and
+#      the GELU's forward"). 3-call profile. Not in the default parts;
 #      SHORT_PARTS="best_latency_dit_cudnn best_latency" puts it beside the scanned-tower policy
 # Ninth session (H100, 2026-12-16): masks, cudnn, pallas and graphs ran (docs/PERFORMANCE.md, run 9;
 # docs/PERFORMANCE_LOG.md, ninth session);

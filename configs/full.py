@@ -14,8 +14,8 @@ every GPU figure since run 9 (the step 410 -> 269 ms on an H100, docs/PERFORMANC
 rows packed, mw_jax/decoder.py). The fastest step measured, 220.4 ms on an H200 (run 19), adds
 both, ``model.remat=dots_attn`` and ``train.mu_dtype=bfloat16`` to this config.
 ``model.dit.attention_impl=cudnn`` puts the DiT blocks' attention on cuDNN too: one launch in
-place of three per block and sampling step (the policy call at batch 1 compiles to 2012 launches
-against 2252 without it; untimed on a GPU, so off; docs/PERFORMANCE.md).
+place of three per block and sampling step (240 launches fewer in the policy call at batch 1,
+H200 deviceless compile; untimed on a GPU, so off; docs/PERFORMANCE.md).
 """
 
 from mw_jax.config import Config, ModelConfig
