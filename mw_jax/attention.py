@@ -4,7 +4,7 @@
     -> (B, Lq, width)
 q/k/v/out are Linear layers with bias; scores are computed in float32. ``mask`` is a
 bool (B, Lq, Lk) (True = attend) or None. ``x_kv=None`` is self-attention (x_kv = x_q): the
-three projections are then one product with the kernels side by side, (Dq, 3, H, Dh), which
+three projections are then one product with the kernels side by side (:func:`fused_projections`), which
 on a GPU is one GEMM and one bias kernel where three projections leave three bias kernels
 (the params are the same three, created as ``nn.DenseGeneral`` creates them).
 ``implementation`` ("xla" or "cudnn"; self-attention without a mask only) routes the product
@@ -53,22 +53,39 @@ def attend(q, k, v, mask=None):
 
 
 class ProjectionParams(nn.Module):
-    """The params of ``nn.DenseGeneral((heads, head_dim))`` over a (..., width) input, created
-    as DenseGeneral creates them (same names, shapes and initialisers, so the same values from
-    the same key), returned instead of applied: kernel (width, heads, head_dim), bias (heads,
-    head_dim)."""
+    """The params of ``nn.DenseGeneral(features)`` (``nn.Dense`` when ``features`` has one entry)
+    over a (..., width) input, created as flax creates them (same names, shapes and
+    initialisers, so the same values from the same key), returned instead of applied:
+    kernel (width, *features), bias (*features) or None."""
 
-    heads: int
-    head_dim: int
+    features: tuple[int, ...]
+    use_bias: bool = True
+    kernel_init: Any = nn.initializers.lecun_normal()
 
     @nn.compact
     def __call__(self, width: int):
-        f = self.heads * self.head_dim
-        kernel = self.param("kernel", lambda k, s, d=jnp.float32: nn.initializers.lecun_normal()(k, (width, f), d)
-                            .reshape(s), (width, self.heads, self.head_dim))
-        bias = self.param("bias", lambda k, s, d=jnp.float32: nn.initializers.zeros(k, (f,), d).reshape(s),
-                          (self.heads, self.head_dim))
+        f = math.prod(self.features)
+        kernel = self.param("kernel", lambda k, s: self.kernel_init(k, (width, f), jnp.float32).reshape(s),
+                            (width, *self.features))
+        bias = self.param("bias", nn.initializers.zeros, self.features, jnp.float32) if self.use_bias else None
         return kernel, bias
+
+
+def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_init=nn.initializers.lecun_normal()):
+    """Several projections of one x (..., width) as one product with their kernels side by side:
+    -> a tuple of (..., *features), one per name, each with the params
+    ``nn.DenseGeneral(features, name=name)`` would have (:class:`ProjectionParams`). On a GPU
+    the product is one GEMM and one bias kernel, where separate projections leave XLA's merged
+    GEMM and a bias kernel each. Each leaf is cast to ``dtype`` before it is reshaped and
+    concatenated, so it stays a leaf used only through its cast (``train.cast_params``,
+    mw_jax.param_cast)."""
+    features = tuple(features)
+    w, f = x.shape[-1], math.prod(features)
+    kb = [ProjectionParams(features, use_bias, kernel_init, name=n)(w) for n in names]
+    y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, f) for k, _ in kb], axis=1)
+    if use_bias:
+        y = y + jnp.concatenate([b.astype(dtype).reshape(f) for _, b in kb])
+    return tuple(part.reshape(*part.shape[:-1], *features) for part in jnp.split(y, len(names), axis=-1))
 
 
 class MultiHeadAttention(nn.Module):
@@ -83,13 +100,7 @@ class MultiHeadAttention(nn.Module):
     def __call__(self, x_q, x_kv=None, mask=None):
         h, dh = self.num_heads, self.width // self.num_heads
         if x_kv is None:  # self-attention: one product with the three kernels side by side
-            kb = [ProjectionParams(h, dh, name=n)(x_q.shape[-1]) for n in ("query", "key", "value")]
-            # each leaf cast, then stacked: a leaf used only through its cast is one that
-            # train.cast_params=bf16_kernels casts once per step (mw_jax.param_cast)
-            kernel = jnp.stack([k_.astype(self.dtype) for k_, _ in kb], axis=1)  # (W, 3, H, Dh)
-            bias = jnp.stack([b_.astype(self.dtype) for _, b_ in kb])  # (3, H, Dh)
-            qkv = jnp.einsum("...w,wthd->...thd", x_q.astype(self.dtype), kernel) + bias
-            q, k, v = (qkv[..., i, :, :] for i in range(3))
+            q, k, v = fused_projections(x_q, ("query", "key", "value"), (h, dh), self.dtype)
         else:
             dense = lambda name: nn.DenseGeneral((h, dh), dtype=self.dtype, name=name)  # noqa: E731
             q = dense("query")(x_q)

@@ -36,7 +36,7 @@ import jax.extend
 import jax.numpy as jnp
 
 from mw_jax.activations import gelu_exact
-from mw_jax.attention import ATTENTION_OUT, name_attention_out
+from mw_jax.attention import ATTENTION_OUT, fused_projections, name_attention_out
 from mw_jax.config import REMAT_POLICIES, VisionConfig
 from mw_jax.sharding import constrain
 
@@ -135,36 +135,6 @@ def remat_block(cls, remat: str, prevent_cse: bool = True):
 def dense(features: int, dtype, name: str, use_bias: bool = True) -> nn.Dense:
     return nn.Dense(features, use_bias=use_bias, dtype=dtype, param_dtype=jnp.float32,
                     kernel_init=nn.initializers.normal(INIT_STD), name=name)
-
-
-class DenseParams(nn.Module):
-    """The params of :func:`dense` (``nn.Dense(features)`` over a (..., width) input), created as
-    nn.Dense creates them (same names, shapes and initialisers, so the same values from the
-    same key), returned instead of applied: kernel (width, features) and bias (features,) or None."""
-
-    features: int
-    use_bias: bool = True
-
-    @nn.compact
-    def __call__(self, width: int):
-        kernel = self.param("kernel", nn.initializers.normal(INIT_STD), (width, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32) if self.use_bias else None
-        return kernel, bias
-
-
-def fused_projections(x, names, features: int, dtype, use_bias: bool = True):
-    """Several :func:`dense` projections of one x (..., width), as one product with their
-    kernels side by side: x -> tuple of (..., features), one per name, each with the params
-    ``dense(features, dtype, name, use_bias)`` would have. On a GPU the product is one GEMM
-    and one bias kernel, where separate projections leave XLA's merged GEMM and a bias kernel
-    each. Each leaf is cast to ``dtype`` before it is concatenated, so it stays a leaf used only
-    through its cast (``train.cast_params=bf16_kernels``, mw_jax.param_cast)."""
-    kb = [DenseParams(features, use_bias, name=n)(x.shape[-1]) for n in names]
-    kernel = jnp.concatenate([k.astype(dtype) for k, _ in kb], axis=1)
-    y = jnp.einsum("...w,wf->...f", x.astype(dtype), kernel)
-    if use_bias:
-        y = y + jnp.concatenate([b.astype(dtype) for _, b in kb])
-    return tuple(jnp.split(y, len(names), axis=-1))
 
 
 class RMSNorm(nn.Module):
@@ -294,7 +264,8 @@ class VisionAttention(nn.Module):
     def __call__(self, x):
         c, h = self.cfg.hidden_size, self.cfg.num_heads
         b, t, _ = x.shape
-        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), c, self.dtype, self.cfg.qkv_bias)
+        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), (c,), self.dtype, self.cfg.qkv_bias,
+                                    nn.initializers.normal(INIT_STD))  # the params of dense(c, ...)
         if self.cfg.use_qk_norm:
             q = RMSNorm(1e-6, name="q_norm")(q)
             k = RMSNorm(1e-6, name="k_norm")(k)

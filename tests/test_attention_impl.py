@@ -205,17 +205,19 @@ def test_cudnn_tower_is_padded_once_not_in_every_layer(monkeypatch):
 
 @pytest.mark.parametrize("use_bias", [True, False])
 def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias):
-    """The ViT's q/k/v as one product (mw_jax.vision.fused_projections): the params nn.Dense
+    """The ViT's q/k/v as one product (mw_jax.attention.fused_projections): the params nn.Dense
     would create (names, shapes, the same values from the same key) and its outputs, with
     non-zero biases."""
     import flax.linen as nn
 
-    from mw_jax.vision import dense, fused_projections
+    from mw_jax.attention import fused_projections
+    from mw_jax.vision import INIT_STD, dense
 
     class Fused(nn.Module):
         @nn.compact
         def __call__(self, x):
-            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), 24, jnp.float32, use_bias)
+            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), (24,), jnp.float32, use_bias,
+                                     nn.initializers.normal(INIT_STD))
 
     class Three(nn.Module):
         @nn.compact

@@ -19,7 +19,7 @@ import pytest
 from mw_jax.attention import MultiHeadAttention
 from mw_jax.config import ConfigError, load_config
 from mw_jax.dit import ActionDiT, layer_norm
-from mw_jax.vision import CUDNN_ATTENTION_FWD
+from mw_jax.vision import CUDNN_ATTENTION_FWD, _sub_jaxprs
 
 ON_GPU = jax.default_backend() == "gpu"
 B, N_CTX = 2, 3  # 3 context tokens + the horizon's 4 action tokens: an odd sequence (7)
@@ -71,16 +71,8 @@ def test_xla_kernel_matches_the_default_attention(scan):
 
 
 def _count_eqns(jaxpr, name):
-    n = 0
-    for eqn in jaxpr.eqns:
-        n += eqn.primitive.name == name
-        for v in eqn.params.values():
-            for x in v if isinstance(v, (list, tuple)) else (v,):
-                if isinstance(x, jax.extend.core.ClosedJaxpr):
-                    n += _count_eqns(x.jaxpr, name)
-                elif isinstance(x, jax.extend.core.Jaxpr):
-                    n += _count_eqns(x, name)
-    return n
+    return sum(eqn.primitive.name == name for eqn in jaxpr.eqns) + sum(
+        _count_eqns(j, name) for eqn in jaxpr.eqns for j in _sub_jaxprs(eqn.params))
 
 
 @pytest.mark.parametrize("scan", [False, True])

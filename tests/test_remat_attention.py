@@ -62,7 +62,7 @@ def test_vit_block_backward_skips_the_attention_output_recompute():
     # recomputes QK^T only (+1)
     assert counts["dots"] - counts["none"] == 2 and counts["dots_attn"] - counts["none"] == 1, counts
     if jax.default_backend() == "cpu":
-        # 4 projections (q/k/v as one product, mw_jax.vision.fused_projections; out; fc1; fc2;
+        # 4 projections (q/k/v as one product, mw_jax.attention.fused_projections; out; fc1; fc2;
         # +2 dots each backward) and QK^T, PV (+2 each): 18 without remat (24 when q, k and v
         # were three products). On a GPU, dot instructions alone counted 18, 20, 19 with the
         # three products (run 19: H200, jax 0.11.2), the other matmuls being library calls or
