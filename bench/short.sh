@@ -233,7 +233,7 @@ n=0  # polled every second, packed every 10: the call ends within a second of it
 while kill -0 $P 2>/dev/null; do sleep 1; n=$(( n + 1 )); [ $(( n % 10 )) -ne 0 ] || pack; done
 pack
 cat "$S/machine.txt"
-for f in train_step_best train_step_best_optax train_step_best_cast latency_best train_step_options train_step_options_cast test_remat_attention train_step_decoder_cudnn latency_decoder_cudnn masks train_step_cudnn train_step_pallas latency_graphs latency_unscanned latency_unrolled latency_unrolled_all train_step latency_cudnn; do
-  [ -f "$S/$f.log" ] || continue
-  echo "=== $f"; grep -v '^BENCH_RESULT' "$S/$f.log" | tail -n 40
+for log in "$S"/*.log; do  # every part's log, the same order as machine.txt's lines
+  [ -f "$log" ] || continue
+  echo "=== $(basename "$log" .log)"; grep -v '^BENCH_RESULT' "$log" | tail -n 40
 done

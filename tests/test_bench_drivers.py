@@ -18,7 +18,8 @@ def _stub(tmp_path):
     stub.write_text("#!/usr/bin/env bash\n"
                     f'if [ "$1" = "-" ]; then exec "{sys.executable}" "$@"; fi\n'
                     f'echo "$*	XLA_FLAGS=${{XLA_FLAGS:-}}" >> "{log}"\n'
-                    f'echo "TRAIN_STEP_ADAM=${{TRAIN_STEP_ADAM:-}}" >> "{tmp_path / "env.log"}"\n')
+                    f'echo "TRAIN_STEP_ADAM=${{TRAIN_STEP_ADAM:-}}" >> "{tmp_path / "env.log"}"\n'
+                    'echo "stub ran $1"\n')  # into the part's log
     stub.chmod(0o755)
     return stub, log
 
@@ -31,6 +32,7 @@ def _run(script, tmp_path, **env):
     r = subprocess.run(["bash", f"bench/{script}"], cwd=REPO, env=full_env, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    (tmp_path / "stdout.txt").write_text(r.stdout)
     scripts = [line.split()[0] for line in log.read_text().splitlines()] if log.exists() else []
     return out, scripts
 
@@ -154,6 +156,18 @@ def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     json_less = [{a for a in x if not a.endswith(".json")} for x in args[2:]]  # each part its own --json
     assert json_less[1] - json_less[0] == {"model.scan_unroll=28"} and json_less[0] <= json_less[1]
     assert [c[1] for c in calls] == ["XLA_FLAGS=--xla_keep=1"] * 4  # default autotuning: no level added
+
+
+def test_short_prints_the_log_of_every_part_it_ran(tmp_path):
+    # the call's output is all a refused file transfer leaves: each part's log tail must be in it,
+    # the parts added since the list of names was written (best_unrolled, ...) included
+    _run("short.sh", tmp_path, SHORT_PARTS="best best_unrolled best_latency_dit_cudnn")
+    printed = (tmp_path / "stdout.txt").read_text()
+    for name, script in [("train_step_best", "train_step"), ("train_step_best_unrolled", "train_step"),
+                         ("latency_best_dit_cudnn", "policy_latency")]:
+        assert f"{name} rc=0" in printed  # machine.txt
+        section = printed.split(f"=== {name}\n", 1)[1]
+        assert section.startswith(f"stub ran bench/{script}.py")
 
 
 def test_short_dit_cudnn_part_is_the_unrolled_policy_with_the_dits_cudnn_attention(tmp_path):
