@@ -74,7 +74,7 @@ class VisionConfig:
     # jax.nn.dot_product_attention's implementation for the ViT's 1025-token self-attention:
     # None = JAX's choice (XLA today), "xla", or "cudnn" (fused flash attention on NVIDIA
     # GPUs; bf16/fp16 compute only), or "pallas" (JAX's Pallas/Triton flash attention,
-    # mw_jax.vision.pallas_self_attention; one device per replica). Not a checkpoint
+    # mw_jax.attention.pallas_self_attention; one device per replica). Not a checkpoint
     # property: --init-from keeps it.
     attention_impl: str | None = None
     # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
@@ -155,7 +155,7 @@ class DiTConfig:
     remat: str = "inherit"
     # the blocks' self-attention kernel: None = the XLA einsum-softmax-einsum
     # (mw_jax.attention.attend), "xla" or "cudnn" through jax.nn.dot_product_attention
-    # (mw_jax.vision.self_attention; "cudnn" is the fused kernel, bf16/fp16 only: one launch
+    # (mw_jax.attention.self_attention; "cudnn" is the fused kernel, bf16/fp16 only: one launch
     # in place of three in each block of each sampling step). Cross-attention
     # (condition="cross") stays on attend. Same params either way.
     attention_impl: str | None = None

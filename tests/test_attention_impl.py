@@ -70,7 +70,7 @@ def test_odd_length_padding_is_exact(t):
     """The padding that lets cuDNN train on the ViT's odd token count (1 + g*g) changes nothing:
     padded + masked XLA attention equals plain XLA attention in values and gradients (on the
     GPU the same code runs with implementation='cudnn')."""
-    from mw_jax.vision import self_attention
+    from mw_jax.attention import self_attention
 
     keys = jax.random.split(jax.random.key(3), 4)
     q, k, v = (jax.random.normal(kk, (2, t, 2, 8), jnp.float32) for kk in keys[:3])
@@ -104,7 +104,7 @@ def test_pallas_flash_attention_equals_xla(t):
     Pallas interpreter, on a GPU compiled by Triton) pads T to its block multiple and masks the
     padding by segment ids: values and gradients equal XLA's attention. Block 16 keeps the
     interpreter fast; the padding logic is the same at the default 64."""
-    from mw_jax.vision import pallas_self_attention
+    from mw_jax.attention import pallas_self_attention
 
     keys = jax.random.split(jax.random.key(5), 4)
     q, k, v = (jax.random.normal(kk, (2, t, 2, 16), jnp.float32) for kk in keys[:3])
@@ -165,7 +165,7 @@ def test_tower_padding_is_exact(monkeypatch):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
     # the check can fail: the same padded tower without the key mask is off by far more than
     # the tolerance above (the padded key enters every real token's softmax)
-    import mw_jax.vision as vision
+    import mw_jax.vision as vision  # VisionAttention calls the name vision imports from mw_jax.attention
 
     real = vision.self_attention
     monkeypatch.setattr(vision, "self_attention",
