@@ -157,18 +157,28 @@ class ProjectionParams(nn.Module):
 def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_init=nn.initializers.lecun_normal()):
     """Several projections of one x (..., width) as one product with their kernels side by side:
     -> a tuple of (..., *features), one per name, each with the params
-    ``nn.DenseGeneral(features, name=name)`` would have (:class:`ProjectionParams`). On a GPU
-    the product is one GEMM and one bias kernel, where separate projections leave XLA's merged
-    GEMM and a bias kernel each. Each leaf is cast to ``dtype`` before it is reshaped and
-    concatenated, so it stays a leaf used only through its cast (``train.cast_params``,
-    mw_jax.param_cast)."""
+    ``nn.DenseGeneral(features, name=name)`` would have (:class:`ProjectionParams`).
+    ``features`` is one tuple for every name, or a sequence of tuples, one per name (the
+    decoder's grouped-query q/k/v, whose widths differ). On a GPU the product is one GEMM and
+    one bias kernel, where separate projections leave XLA's merged GEMM and a bias kernel each.
+    Each leaf is cast to ``dtype`` before it is reshaped and concatenated, so it stays a leaf
+    used only through its cast (``train.cast_params``, mw_jax.param_cast)."""
     features = tuple(features)
-    w, f = x.shape[-1], math.prod(features)
-    kb = [ProjectionParams(features, use_bias, kernel_init, name=n)(w) for n in names]
-    y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, f) for k, _ in kb], axis=1)
+    if features and isinstance(features[0], (tuple, list)):
+        per_name = [tuple(f) for f in features]
+        if len(per_name) != len(names):
+            raise ValueError(f"fused_projections: {len(per_name)} feature tuples for {len(names)} names {names}")
+    else:
+        per_name = [features] * len(names)
+    w = x.shape[-1]
+    sizes = [math.prod(f) for f in per_name]
+    kb = [ProjectionParams(f, use_bias, kernel_init, name=n)(w) for n, f in zip(names, per_name)]
+    y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, s) for (k, _), s in zip(kb, sizes)], axis=1)
     if use_bias:
-        y = y + jnp.concatenate([b.astype(dtype).reshape(f) for _, b in kb])
-    return tuple(part.reshape(*part.shape[:-1], *features) for part in jnp.split(y, len(names), axis=-1))
+        y = y + jnp.concatenate([b.astype(dtype).reshape(s) for (_, b), s in zip(kb, sizes)])
+    ends = [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)]
+    parts = jnp.split(y, ends, axis=-1)
+    return tuple(part.reshape(*part.shape[:-1], *f) for part, f in zip(parts, per_name))
 
 
 class MultiHeadAttention(nn.Module):

@@ -33,7 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mw_jax.attention import name_attention_out
+from mw_jax.attention import fused_projections, name_attention_out
 from mw_jax.config import DecoderConfig
 from mw_jax.vision import INIT_STD, RMSNorm, dense, remat_block
 from mw_jax.sharding import constrain
@@ -73,9 +73,13 @@ class Qwen2Attention(nn.Module):
         c = self.cfg
         b, l, _ = x.shape
         hd = c.head_dim
-        q = dense(c.num_heads * hd, self.dtype, "q_proj")(x).reshape(b, l, c.num_heads, hd)
-        k = dense(c.num_kv_heads * hd, self.dtype, "k_proj")(x).reshape(b, l, c.num_kv_heads, hd)
-        v = dense(c.num_kv_heads * hd, self.dtype, "v_proj")(x).reshape(b, l, c.num_kv_heads, hd)
+        # one product over the three kernels side by side (grouped-query: k and v are narrower);
+        # the params are the three nn.Dense's (mw_jax.attention.fused_projections)
+        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"),
+                                    ((c.num_heads * hd,), (c.num_kv_heads * hd,), (c.num_kv_heads * hd,)),
+                                    self.dtype, True, nn.initializers.normal(INIT_STD))
+        q = q.reshape(b, l, c.num_heads, hd)
+        k, v = (a.reshape(b, l, c.num_kv_heads, hd) for a in (k, v))
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         if mask is None:
             o = jax.nn.dot_product_attention(q, k, v, scale=hd ** -0.5, is_causal=True,

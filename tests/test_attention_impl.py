@@ -204,10 +204,11 @@ def test_cudnn_tower_is_padded_once_not_in_every_layer(monkeypatch):
 
 
 @pytest.mark.parametrize("use_bias", [True, False])
-def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias):
-    """The ViT's q/k/v as one product (mw_jax.attention.fused_projections): the params nn.Dense
-    would create (names, shapes, the same values from the same key) and its outputs, with
-    non-zero biases."""
+@pytest.mark.parametrize("widths", [(24, 24, 24), (24, 8, 8)], ids=["vit", "grouped_query"])
+def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias, widths):
+    """The ViT's q/k/v (one width) and the decoder's (grouped-query: k, v narrower) as one product
+    (mw_jax.attention.fused_projections): the params nn.Dense would create (names, shapes, the
+    same values from the same key) and its outputs, with non-zero biases."""
     import flax.linen as nn
 
     from mw_jax.attention import fused_projections
@@ -216,13 +217,14 @@ def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias):
     class Fused(nn.Module):
         @nn.compact
         def __call__(self, x):
-            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), (24,), jnp.float32, use_bias,
+            features = (widths[0],) if len(set(widths)) == 1 else tuple((w,) for w in widths)
+            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), features, jnp.float32, use_bias,
                                      nn.initializers.normal(INIT_STD))
 
     class Three(nn.Module):
         @nn.compact
         def __call__(self, x):
-            return tuple(dense(24, jnp.float32, n, use_bias)(x) for n in ("q_proj", "k_proj", "v_proj"))
+            return tuple(dense(w, jnp.float32, n, use_bias)(x) for w, n in zip(widths, ("q_proj", "k_proj", "v_proj")))
 
     x = jax.random.normal(jax.random.key(1), (2, 5, 16))
     pf, p3 = Fused().init(jax.random.key(0), x), Three().init(jax.random.key(0), x)
@@ -230,5 +232,7 @@ def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias):
     assert set(pf["params"]) == {"q_proj", "k_proj", "v_proj"}
     assert ("bias" in pf["params"]["q_proj"]) == use_bias
     params = jax.tree_util.tree_map(lambda a: a + 0.1 * jax.random.normal(jax.random.key(2), a.shape), pf)
-    for a, b in zip(Fused().apply(params, x), Three().apply(params, x)):
+    outs = Fused().apply(params, x), Three().apply(params, x)
+    assert [o.shape for o in outs[0]] == [(2, 5, w) for w in widths]
+    for a, b in zip(*outs):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
