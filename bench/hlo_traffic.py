@@ -9,7 +9,9 @@ reads and writes in HBM per call of the program (each while loop's body counted 
 trip count runs it):
 
 - reads: each operand's bytes, except where the fused computation only slices the operand
-  (``dynamic-slice``, ``slice``, ``gather``: the bytes taken) or only updates it in place
+  (``dynamic-slice``, ``slice``, ``gather``: the bytes taken, also when an element-wise
+  ``convert``/``bitcast``/``copy``/``reshape`` comes between: a layer's weights cast and taken
+  from the stack) or only updates it in place
   (the buffer of a ``dynamic-update-slice`` or ``scatter``: nothing read);
 - writes: the output's bytes, except for an in-place dynamic-update-slice or scatter (the
   update's bytes).
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import math
 import pathlib
 import re
 import sys
@@ -38,7 +41,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from bench.gpu_aot import (  # noqa: E402
-    _OPERAND, _async_output, _attr, _bytes, _launch_kind, _written_bytes, loop_multipliers, parse_computations)
+    _ARRAY, _OPERAND, _async_output, _attr, _bytes, _launch_kind, _written_bytes, loop_multipliers, parse_computations)
 
 # a component is the first of these found in an instruction's op_name
 COMPONENTS = (("vision", "/vision"), ("projector", "projector"), ("decoder", "/decoder"), ("aimg", "/aimg"),
@@ -60,10 +63,19 @@ def operand_names(args: str) -> list[str]:
     return _OPERAND.findall(args)
 
 
+_PASSTHROUGH = ("convert", "bitcast", "copy", "reshape")  # one operand, each output element from one input element
+
+
+def _elements(type_text: str) -> int:
+    return sum(math.prod(int(d) for d in dims.split(",") if d) for _, dims in _ARRAY.findall(type_text))
+
+
 def _parameter_reads(fused: list[dict]) -> dict[int, int | None]:
     """For a fused computation: parameter index -> bytes it reads of that operand when every use
-    of the parameter slices or gathers from it (the slices' bytes) or is the buffer of an in-place
-    dynamic-update-slice or scatter (0); None where some use reads it whole."""
+    of the parameter slices or gathers from it (the slices' bytes), directly or through
+    element-wise :data:`_PASSTHROUGH` ops (``convert`` then ``slice``: a layer's weights cast and
+    taken from the stack; the elements taken, at the parameter's bytes each), or is the buffer
+    of an in-place dynamic-update-slice or scatter (0); None where some use reads it whole."""
     params = {}
     for ins in fused:
         if ins["op"] == "parameter":
@@ -73,22 +85,32 @@ def _parameter_reads(fused: list[dict]) -> dict[int, int | None]:
     uses = collections.defaultdict(list)
     for ins in fused:
         for pos, o in enumerate(operand_names(ins["args"])):
-            if o in params:
-                uses[o].append((ins, pos))
-    out = {}
-    for name, idx in params.items():
+            uses[o].append((ins, pos))
+
+    def sliced(name: str, direct: bool) -> int | None:  # elements read of value ``name``; None: all
         total = 0
         for ins, pos in uses.get(name, []):
             if ins["op"] in ("dynamic-slice", "slice", "gather") and pos == 0:
-                total += _bytes(ins["type"])  # the rows it takes
-            elif ins["op"] in ("dynamic-update-slice", "scatter") and pos == 0:
+                total += _elements(ins["type"])  # the rows it takes
+            elif direct and ins["op"] in ("dynamic-update-slice", "scatter") and pos == 0:
                 pass  # the buffer updated in place
             elif ins["op"] in ("dynamic-slice", "dynamic-update-slice") and pos >= 2:
                 pass  # an index scalar
+            elif ins["op"] in _PASSTHROUGH and not ins["line"].lstrip().startswith("ROOT"):
+                inner = sliced(ins["name"], False)
+                if inner is None:
+                    return None
+                total += inner
             else:
-                total = None
-                break
-        out[idx] = total
+                return None
+        return total
+
+    out = {}
+    types = {ins["name"]: ins["type"] for ins in fused}
+    for name, idx in params.items():
+        n = sliced(name, True)
+        full_bytes, full_elements = _bytes(types[name]), _elements(types[name])
+        out[idx] = None if n is None else (n * full_bytes // full_elements if full_elements else 0)
     return out
 
 

@@ -41,7 +41,7 @@ def test_scanned_tower_copies_each_slice_out_once_per_layer():
 
 
 FUSED = """
-%fused (p0: f32[24,64], p1: f32[1,64], p2: s32[], p3: f32[24,64], p4: f32[8], p5: f32[1000,64], p6: s32[3,1]) -> (f32[24,64], f32[1,64]) {
+%fused (p0: f32[24,64], p1: f32[1,64], p2: s32[], p3: f32[24,64], p4: f32[8], p5: f32[1000,64], p6: s32[3,1], p7: f32[28,16], p8: f32[28,16]) -> (f32[24,64], f32[1,64]) {
   %p0 = f32[24,64]{1,0} parameter(0)
   %p1 = f32[1,64]{1,0} parameter(1)
   %p2 = s32[] parameter(2)
@@ -54,6 +54,14 @@ FUSED = """
   %p5 = f32[1000,64]{1,0} parameter(5)
   %p6 = s32[3,1]{1,0} parameter(6)
   %g = f32[3,64]{1,0} gather(%p5, %p6), offset_dims={1}, collapsed_slice_dims={0}, start_index_map={0}, index_vector_dim=1, slice_sizes={1,64}
+  %p7 = f32[28,16]{1,0} parameter(7)
+  %c7 = bf16[28,16]{1,0} convert(%p7)
+  %s7 = bf16[1,16]{1,0} slice(%c7), slice={[3:4], [0:16]}
+  %b7 = bf16[16]{0} bitcast(%s7)
+  %p8 = f32[28,16]{1,0} parameter(8)
+  %c8 = bf16[28,16]{1,0} convert(%p8)
+  %s8 = bf16[1,16]{1,0} slice(%c8), slice={[3:4], [0:16]}
+  %n8 = bf16[28,16]{1,0} negate(%c8)
   ROOT %t = (f32[24,64]{1,0}, f32[2,64]{1,0}) tuple(%dus, %s)
 }
 """
@@ -62,7 +70,9 @@ FUSED = """
 def test_parameter_reads_count_slices_and_gathers_and_skip_an_in_place_update_buffer():
     comps, _ = hlo_traffic.parse_computations(FUSED + "ENTRY %e () -> f32[] {\n  %c = f32[] constant(0)\n}\n")
     reads = hlo_traffic._parameter_reads(comps["fused"])
-    assert reads == {0: 0, 1: None, 2: 0, 3: 2 * 64 * 4, 4: None, 5: 3 * 64 * 4, 6: None}
+    # p7: a layer's weights cast, then sliced from the stack: its 16 float32 elements, not the stack;
+    # p8: the same cast also read whole (negated): all of it
+    assert reads == {0: 0, 1: None, 2: 0, 3: 2 * 64 * 4, 4: None, 5: 3 * 64 * 4, 6: None, 7: 16 * 4, 8: None}
 
 
 def test_operand_names_stop_at_the_operand_list():
