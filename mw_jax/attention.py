@@ -20,6 +20,7 @@ length padded for cuDNN) and :func:`pallas_self_attention` (Pallas' flash kernel
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -156,29 +157,24 @@ class ProjectionParams(nn.Module):
 
 def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_init=nn.initializers.lecun_normal()):
     """Several projections of one x (..., width) as one product with their kernels side by side:
-    -> a tuple of (..., *features), one per name, each with the params
-    ``nn.DenseGeneral(features, name=name)`` would have (:class:`ProjectionParams`).
-    ``features`` is one tuple for every name, or a sequence of tuples, one per name (the
-    decoder's grouped-query q/k/v, whose widths differ). On a GPU the product is one GEMM and
-    one bias kernel, where separate projections leave XLA's merged GEMM and a bias kernel each.
-    Each leaf is cast to ``dtype`` before it is reshaped and concatenated, so it stays a leaf
-    used only through its cast (``train.cast_params``, mw_jax.param_cast)."""
-    features = tuple(features)
-    if features and isinstance(features[0], (tuple, list)):
-        per_name = [tuple(f) for f in features]
-        if len(per_name) != len(names):
-            raise ValueError(f"fused_projections: {len(per_name)} feature tuples for {len(names)} names {names}")
-    else:
-        per_name = [features] * len(names)
+    ``features`` holds one tuple per name (widths may differ: the decoder's grouped-query k and v
+    are narrower than q) -> a tuple of (..., *features[i]), each with the params
+    ``nn.DenseGeneral(features[i], name=names[i])`` would have (:class:`ProjectionParams`). On a
+    GPU the product is one GEMM and one bias kernel, where separate projections leave XLA's
+    merged GEMM and a bias kernel each. Each leaf is cast to ``dtype`` before it is reshaped and
+    concatenated, so it stays a leaf used only through its cast (``train.cast_params``,
+    mw_jax.param_cast)."""
+    features = [tuple(f) for f in features]
+    if len(features) != len(names):
+        raise ValueError(f"fused_projections: {len(features)} feature tuples for {len(names)} names {names}")
     w = x.shape[-1]
-    sizes = [math.prod(f) for f in per_name]
-    kb = [ProjectionParams(f, use_bias, kernel_init, name=n)(w) for n, f in zip(names, per_name)]
+    sizes = [math.prod(f) for f in features]
+    kb = [ProjectionParams(f, use_bias, kernel_init, name=n)(w) for n, f in zip(names, features)]
     y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, s) for (k, _), s in zip(kb, sizes)], axis=1)
     if use_bias:
         y = y + jnp.concatenate([b.astype(dtype).reshape(s) for (_, b), s in zip(kb, sizes)])
-    ends = [sum(sizes[:i + 1]) for i in range(len(sizes) - 1)]
-    parts = jnp.split(y, ends, axis=-1)
-    return tuple(part.reshape(*part.shape[:-1], *f) for part, f in zip(parts, per_name))
+    parts = jnp.split(y, list(itertools.accumulate(sizes))[:-1], axis=-1)
+    return tuple(part.reshape(*part.shape[:-1], *f) for part, f in zip(parts, features))
 
 
 class MultiHeadAttention(nn.Module):
@@ -193,7 +189,7 @@ class MultiHeadAttention(nn.Module):
     def __call__(self, x_q, x_kv=None, mask=None):
         h, dh = self.num_heads, self.width // self.num_heads
         if x_kv is None:  # self-attention: one product with the three kernels side by side
-            q, k, v = fused_projections(x_q, ("query", "key", "value"), (h, dh), self.dtype)
+            q, k, v = fused_projections(x_q, ("query", "key", "value"), ((h, dh),) * 3, self.dtype)
         else:
             dense = lambda name: nn.DenseGeneral((h, dh), dtype=self.dtype, name=name)  # noqa: E731
             q = dense("query")(x_q)

@@ -36,8 +36,7 @@ import jax.extend
 import jax.numpy as jnp
 
 from mw_jax.activations import gelu_exact
-from mw_jax.attention import (ATTENTION_OUT, PALLAS_BLOCK, fused_projections, name_attention_out,  # noqa: F401
-                              pallas_self_attention, self_attention)
+from mw_jax.attention import ATTENTION_OUT, fused_projections, name_attention_out, self_attention
 from mw_jax.config import REMAT_POLICIES, VisionConfig
 from mw_jax.sharding import constrain
 
@@ -184,7 +183,7 @@ class VisionAttention(nn.Module):
     def __call__(self, x):
         c, h = self.cfg.hidden_size, self.cfg.num_heads
         b, t, _ = x.shape
-        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), (c,), self.dtype, self.cfg.qkv_bias,
+        q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), ((c,),) * 3, self.dtype, self.cfg.qkv_bias,
                                     nn.initializers.normal(INIT_STD))  # the params of dense(c, ...)
         if self.cfg.use_qk_norm:
             q = RMSNorm(1e-6, name="q_norm")(q)

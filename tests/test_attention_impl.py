@@ -217,8 +217,7 @@ def test_fused_qkv_projection_has_the_three_denses_params_and_output(use_bias, w
     class Fused(nn.Module):
         @nn.compact
         def __call__(self, x):
-            features = (widths[0],) if len(set(widths)) == 1 else tuple((w,) for w in widths)
-            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), features, jnp.float32, use_bias,
+            return fused_projections(x, ("q_proj", "k_proj", "v_proj"), [(w,) for w in widths], jnp.float32, use_bias,
                                      nn.initializers.normal(INIT_STD))
 
     class Three(nn.Module):
