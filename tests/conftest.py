@@ -47,6 +47,16 @@ for _flag, _probe in _COMPILE_FLAGS:
         continue
     os.environ["XLA_FLAGS"] += " " + _flag
 
+# The README's command runs the suite in two processes (pytest-xdist, `-n 2 --dist loadfile`:
+# a file's tests, and its module fixtures, stay in one process). On 2 cores (2026-12-18) it
+# took 736 s of pytest against 1169 s in one process; XLA compiles these tiny programs mostly on
+# one thread, so one process used ~1.15 cores. Workers inherit this process's environment (the
+# flags above, the cache below). Two processes on one GPU would each preallocate 75% of its
+# memory, so a worker allocates on demand unless the caller said otherwise.
+if os.environ.get("PYTEST_XDIST_WORKER") and not any(
+        v in os.environ for v in ("XLA_PYTHON_CLIENT_PREALLOCATE", "XLA_PYTHON_CLIENT_MEM_FRACTION")):
+    os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+
 # One persistent XLA cache for the whole session, fresh each run: many tests (and the train.py,
 # evaluate.py and export subprocesses they start) compile the same tiny programs -- the init,
 # the train step -- from new Python objects, which jit's in-memory cache cannot share.
