@@ -43,6 +43,7 @@ def run():
     return dict(cfg=cfg, policy=policy, ts=ts, batches=batches, states=states)
 
 
+@pytest.mark.slow
 def test_save_restore_continue_equals_uninterrupted(run, tmp_path):
     ts, states = run["ts"], run["states"]
     ckpt = ck.Checkpointer(tmp_path, save_every=2, keep=3)

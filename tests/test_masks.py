@@ -79,6 +79,7 @@ def test_forward_kinematics_matches_mujoco():
         env.close()
 
 
+@pytest.mark.slow
 def test_mjx_kinematics_path_matches_jax_path():
     """kinematics="mjx" (mjx.kinematics + camlight on the render-only model) gives the same
     poses as the pure-JAX FK and hence the same mask (one 16x16 frame: ~20 s on 2 cores)."""

@@ -29,6 +29,7 @@ def _perturbed(params, scale=0.05):
                                   params)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_every_parameter_learns_and_tiny_model_overfits(variant):
     """Each variant: (1) every parameter it builds gets a non-zero gradient; (2) on a fixed

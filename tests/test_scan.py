@@ -56,6 +56,7 @@ def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
         lambda x: np.zeros(x.shape, x.dtype), su)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("remat", ["full"])  # the full config's policy (none: the same code path without nn.remat)
 def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
     """One AdamW step of the scanned model on a 2x4 mesh == the unrolled model's on 1 device
@@ -143,6 +144,7 @@ def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
         load_config("tiny", ["model.dit.scan_unroll=0"])
 
 
+@pytest.mark.slow
 def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     """The train step with the towers' and the DiT's scans unrolled (model.scan_unroll and
     model.dit.scan_unroll >= depth, bench/short.sh's best_unrolled) is the scanned step: same

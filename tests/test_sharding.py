@@ -141,6 +141,7 @@ def _max_abs_diff(a, b):
                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mesh_data,mesh_fsdp", MESHES)
 def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
     ts = setup["steps"][(mesh_data, mesh_fsdp)]

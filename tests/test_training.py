@@ -220,6 +220,7 @@ def _env(cache_dir):
     return env
 
 
+@pytest.mark.slow
 def test_sigkill_between_saves_then_resume(tmp_path):
     env = _env(tmp_path / "jax_cache")
     killed, full = tmp_path / "killed", tmp_path / "full"

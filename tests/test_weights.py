@@ -311,6 +311,7 @@ def test_scanned_policy_layout_merge_and_export(tmp_path):
     jax.tree.map(np.testing.assert_array_equal, back, vlm_ref)
 
 
+@pytest.mark.slow
 def test_train_init_from_starts_from_the_checkpoint(ckpt, tmp_path):
     """train.py --init-from: the VLM starts from the converted weights (lr 0 keeps them),
     the heads start fresh, and the checkpoint's tokenizer setting is adopted; under
