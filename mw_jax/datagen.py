@@ -30,6 +30,7 @@ where it stopped (``complete`` is set in the manifest only at the very end).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -325,14 +326,57 @@ def compute_norm_stats(cfg, episodes: list[dict]) -> dict:
     return stats
 
 
+EPISODE_FILES = ("images.npy", "data.npz", "meta.json", "masks.npy")
+
+
+def _already_complete(root: pathlib.Path, old: dict, base: dict) -> bool:
+    """Whether the data at ``root`` is what ``base`` describes, complete, with every file of
+    every episode present: then a run has nothing to do."""
+    if not old.get("complete") or any(old.get(k) != v for k, v in base.items()):
+        return False
+    if not (root / "norm_stats.json").is_file():
+        return False
+    return all((episode_dir(root, e["task"], e["seed"]) / f).is_file()
+               for e in old.get("episodes", []) for f in EPISODE_FILES)
+
+
+@contextlib.contextmanager
+def _exclusive(root: pathlib.Path):
+    """One generating process per dataset directory at a time (an advisory ``flock`` on
+    ``root/.lock``): a second process on the same path, such as another host of a multi-host
+    run or another test worker, waits, then finds the data complete."""
+    with open(root / ".lock", "a") as f:
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no lock
+            yield
+            return
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
 def generate(cfg, progress: bool = True) -> dict:
-    """Whole pipeline (resumable). Returns the manifest."""
+    """Whole pipeline (resumable; one process per path at a time). Returns the manifest.
+
+    On data already complete for this config (same data settings and library versions,
+    every file present) it writes nothing and returns the manifest with ``ran_this_call``
+    zero, so readers of the directory never see it marked incomplete by a run with nothing
+    to do.
+    """
+    root = pathlib.Path(cfg.data.path)
+    root.mkdir(parents=True, exist_ok=True)
+    with _exclusive(root):
+        return _generate(cfg, root, progress)
+
+
+def _generate(cfg, root: pathlib.Path, progress: bool) -> dict:
     from mw_jax import config as cfglib
     from mw_jax import seeds as seedlib
 
     d = cfg.data
-    root = pathlib.Path(d.path)
-    root.mkdir(parents=True, exist_ok=True)
     base = {"format": FORMAT_VERSION, "versions": versions(), "camera": d.camera,
             "image_size": d.image_size, "mask_resolution": d.mask_resolution,
             "episode_length": d.episode_length, "episodes_per_task": d.episodes_per_task,
@@ -344,6 +388,8 @@ def generate(cfg, progress: bool = True) -> dict:
             if old.get(k) != base[k]:
                 raise ValueError(f"{root}: existing data has {k}={old.get(k)!r}, config says "
                                  f"{base[k]!r}; use another data.path or delete it")
+        if _already_complete(root, old, base):
+            return {**old, "ran_this_call": {"episodes": 0, "masks": 0}}
     _atomic_write_json(mpath, {**base, "complete": False})
     t0 = time.time()
     run_stats: dict = {}
@@ -373,6 +419,9 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, args.overrides)
     m = generate(cfg, progress=not args.no_progress)
     n = len(m["episodes"])
+    if m["ran_this_call"] == {"episodes": 0, "masks": 0}:
+        print(f"{cfg.data.path}: complete, {n} episodes; nothing to do")
+        return 0
     print(f"{cfg.data.path}: {n} episodes, {sum(len(v) for v in m['seeds'].values())} seeds tried, "
           f"episodes {m['timing_s']['episodes']} s, masks {m['timing_s']['masks']} s")
     return 0

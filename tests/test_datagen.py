@@ -5,6 +5,8 @@ import json
 import os
 import pathlib
 import shutil
+import subprocess
+import sys
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -86,12 +88,18 @@ def test_replay_reproduces_states(tiny):
             env.close()
 
 
-def test_resume_does_not_redo(tiny):
+def test_resume_does_not_redo(tiny, tmp_path):
     cfg, _ = tiny
-    # a clean second run: nothing to do
+    # a clean second run: nothing to do, and nothing written (readers never see it incomplete)
+    mpath = pathlib.Path(cfg.data.path) / "manifest.json"
+    before = mpath.stat().st_mtime_ns
     m2 = datagen.generate(cfg, progress=False)
     assert m2["ran_this_call"] == {"episodes": 0, "masks": 0}
-    # simulate an interrupt: one episode (and its masks) missing, manifest incomplete
+    assert mpath.stat().st_mtime_ns == before
+    # on a copy (other test files, in other workers, read the shared data): simulate an
+    # interrupt, one episode (and its masks) missing, manifest incomplete
+    shutil.copytree(cfg.data.path, tmp_path / "data")
+    cfg = cfglib.apply_overrides(cfg, {"data.path": str(tmp_path / "data")})
     e = m2["episodes"][-1]
     d = datagen.episode_dir(cfg.data.path, e["task"], e["seed"])
     shutil.rmtree(d)
@@ -100,6 +108,22 @@ def test_resume_does_not_redo(tiny):
     m3 = datagen.generate(cfg, progress=False)
     assert m3["ran_this_call"] == {"episodes": 1, "masks": 1}
     assert m3["episodes"] == m2["episodes"] and m3["seeds"] == m2["seeds"]
+
+
+def test_two_processes_on_one_path_generate_it_once(tmp_path):
+    """Two datagen processes on the same path (two hosts of a run, two test workers): the
+    second waits for the first's lock, then finds the data complete and does nothing."""
+    path = tmp_path / "data"
+    cmd = [sys.executable, "-m", "mw_jax.datagen", "--config", "configs/tiny.py", "--no-progress",
+           "data.episode_length=4", "data.episodes_per_task=1", "data.workers=1", f"data.path={path}"]
+    root = pathlib.Path(datagen.__file__).resolve().parent.parent
+    procs = [subprocess.Popen(cmd, cwd=root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    lines = sorted(o[0].strip().splitlines()[-1] for o in outs)
+    assert lines[0].startswith(f"{path}: 2 episodes, "), lines
+    assert lines[1] == f"{path}: complete, 2 episodes; nothing to do", lines
 
 
 def test_rollout_is_deterministic():
