@@ -13,8 +13,9 @@ A sample is one frame t (0 <= t < T) of one episode:
   row-major); past the last frame T the last frame is repeated.
 
 :func:`make_loader` yields batches of these (leading axis B) forever: seeded epoch
-permutations, per-host sharding (``perm[shard_index::shard_count]``), a background
-prefetch thread.
+permutations, per-host sharding (host ``i`` loads rows ``[i * b, (i + 1) * b)`` of each global
+batch, so the global batches do not depend on the number of hosts), a background prefetch
+thread.
 """
 
 from __future__ import annotations
@@ -135,15 +136,29 @@ def action_chunk(actions: np.ndarray, t: int, horizon: int) -> np.ndarray:
     return actions[np.minimum(np.arange(t, t + horizon), len(actions) - 1)]
 
 
-def _sample_indices(n: int, seed: int, shard_index: int, shard_count: int, skip: int = 0) -> Iterator[int]:
-    """This shard's sample stream: epoch permutations of [0, n), ``skip`` samples dropped."""
-    per_epoch = len(range(shard_index, n, shard_count))
-    if per_epoch == 0:
-        raise ValueError(f"shard {shard_index}/{shard_count} of {n} samples is empty")
-    epoch, offset = divmod(int(skip), per_epoch)
+def _sample_indices(n: int, seed: int, shard_index: int, shard_count: int, batch_size: int,
+                    start_step: int = 0) -> Iterator[int]:
+    """This host's sample stream, ``batch_size`` (per host) indices a step.
+
+    The global stream is the concatenation of the epoch permutations of [0, n)
+    (``default_rng([seed, epoch])``); global batch k is its positions
+    ``[k * B, (k + 1) * B)`` with ``B = batch_size * shard_count``, and host ``i`` takes rows
+    ``[i * batch_size, (i + 1) * batch_size)`` of it: the rows its devices hold
+    (:func:`mw_jax.sharding.shard_batch`). So the global batches, row for row, do not
+    depend on the number of hosts. The stream starts at batch ``start_step``.
+    """
+    if n <= 0:
+        raise ValueError("the dataset has no samples")
+    B = batch_size * shard_count
+    lo, hi = shard_index * batch_size, (shard_index + 1) * batch_size
+    epoch, offset = divmod(int(start_step) * B, n)
+    pos = 0  # position within the current global batch
     while True:
         perm = np.random.default_rng([seed, epoch]).permutation(n)
-        yield from perm[shard_index::shard_count][offset:].tolist()
+        for idx in perm[offset:].tolist():
+            if lo <= pos < hi:
+                yield idx
+            pos = (pos + 1) % B
         offset = 0
         epoch += 1
 
@@ -157,9 +172,10 @@ def make_loader(dataset: MetaWorldDataset, cfg, batch_size: int, seed: int = 0,
 
     ``prompt_fn(instruction) -> (ids int32 (L,), mask bool (L,))``; default
     ``mw_jax.prompt.PromptBuilder(cfg).encode``. Results are cached per instruction and
-    left-padded to a common length. Samples of different shards are disjoint (each
-    epoch's permutation is split ``perm[shard_index::shard_count]``); the same seed gives
-    the same order.
+    left-padded to a common length. Shard ``shard_index`` of ``shard_count`` yields its rows of
+    each global batch of ``batch_size * shard_count`` (see :func:`_sample_indices`): shards
+    are disjoint within an epoch, and their batches stacked in shard order are the batches
+    of one shard of the global size. The same seed gives the same order.
     """
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"shard_index {shard_index} not in [0, {shard_count})")
@@ -229,8 +245,8 @@ def make_loader(dataset: MetaWorldDataset, cfg, batch_size: int, seed: int = 0,
         return out
 
     def batches() -> Iterator[dict[str, np.ndarray]]:
-        it = _sample_indices(dataset.num_samples, seed, shard_index, shard_count,
-                             skip=int(start_step or 0) * batch_size)
+        it = _sample_indices(dataset.num_samples, seed, shard_index, shard_count, batch_size,
+                             start_step=int(start_step or 0))
         while True:
             yield build([next(it) for _ in range(batch_size)])
 

@@ -101,23 +101,30 @@ def test_shards_disjoint_and_seeded(tiny):
     n = len(ds)
     fn = _prompt_fn(cfg)
 
-    def idx(seed, si, sc, count):
-        it = make_loader(ds, cfg, 1, seed=seed, prompt_fn=fn, shard_index=si, shard_count=sc,
-                         with_index=True, prefetch=2)
+    def idx(seed, si, sc, count, batch=1, start_step=0):
+        it = make_loader(ds, cfg, batch, seed=seed, prompt_fn=fn, shard_index=si, shard_count=sc,
+                         with_index=True, prefetch=2, start_step=start_step)
         out = []
         for _ in range(count):
             b = next(it)
-            out.append((int(b["episode"][0]), int(b["t"][0])))
+            out.append(list(zip(b["episode"].tolist(), b["t"].tolist())))
         return out
 
     a = idx(0, 0, 2, n // 2)
     b = idx(0, 1, 2, n // 2)
-    assert not set(a) & set(b)
-    assert len(set(a) | set(b)) == 2 * (n // 2)
+    assert not {x for r in a for x in r} & {x for r in b for x in r}
+    assert len({x for r in a + b for x in r}) == 2 * (n // 2)
     assert idx(0, 0, 2, n // 2) == a  # same seed, same order
     assert idx(5, 0, 2, n // 2) != a
     full = idx(3, 0, 1, n)
-    assert len(set(full)) == n  # one epoch visits every sample once
+    assert len({x for r in full for x in r}) == n  # one epoch visits every sample once
+    # the global batches do not depend on the host count: 3 hosts' rows, stacked in host
+    # order, are one host's batch of the global size, across an epoch boundary and resumed
+    steps = n // 6 + 2
+    whole = idx(7, 0, 1, steps, batch=6)
+    hosts = [idx(7, i, 3, steps, batch=2) for i in range(3)]
+    assert [sum((h[k] for h in hosts), []) for k in range(steps)] == whole
+    assert sum((idx(7, i, 3, 1, batch=2, start_step=steps - 1)[0] for i in range(3)), []) == whole[-1]
     # start_step resumes the same stream (across an epoch boundary, too)
     it = make_loader(ds, cfg, 3, seed=0, prompt_fn=fn, with_index=True, prefetch=0)
     seq = [next(it) for _ in range(n // 3 + 3)]
