@@ -104,6 +104,14 @@ class MotionWeave(nn.Module):
         return self.velocity(x_tau, tau, context, P), logits
 
 
+def init_model_config(m):
+    """ModelConfig -> the same with its unroll knobs at 1 / off. They change how the program
+    loops, never the parameter tree or the values each layer's init draws (``nn.scan`` splits
+    the params RNG per layer whatever its unroll), so this is the config to initialise with."""
+    return dataclasses.replace(m, scan_unroll=1, euler_unroll=False,
+                               dit=dataclasses.replace(m.dit, scan_unroll=1))
+
+
 @dataclasses.dataclass(frozen=True)
 class MotionWeavePolicy:
     cfg: Config
@@ -114,10 +122,16 @@ class MotionWeavePolicy:
 
     # ------------------------------------------------------------------ init / fakes
     def init(self, rng) -> Any:
+        """rng -> float32 params. Built with the latency knobs off (model.scan_unroll,
+        model.dit.scan_unroll, model.euler_unroll: same parameters, see :func:`init_model_config`),
+        so an unrolled config does not pay for an unrolled init program: on an H100 the full
+        config's state took 112.8 s to initialise with the towers unrolled, 11.2 s scanned
+        (run 33, docs/PERFORMANCE.md)."""
         obs = {k: jnp.asarray(v) for k, v in self.fake_obs(1).items()}
         m = self.cfg.model
         x = jnp.zeros((1, m.action_horizon, m.action_dim), jnp.float32)
-        return self.model.init(rng, obs, x, jnp.ones((1,), jnp.float32))["params"]
+        model = MotionWeave(init_model_config(m))
+        return model.init(rng, obs, x, jnp.ones((1,), jnp.float32))["params"]
 
     def prompt_length(self) -> int:
         """Length L of the token sequence fake batches use (N_v image tokens + text + template)."""

@@ -144,6 +144,28 @@ def test_unrolled_scans_and_euler_loop_sample_the_same_with_no_loop_left():
         load_config("tiny", ["model.dit.scan_unroll=0"])
 
 
+def test_unrolled_config_initialises_with_the_scanned_program_and_values():
+    """policy.init ignores the unroll knobs: an unrolled config's init program is the scanned
+    one, loops and all (on an H100 the unrolled init took 112.8 s against 11.2 s, run 33), and
+    its params are what the unrolled module's own init draws (<= 1e-6: the same random draws,
+    rounded in other fusions), so nothing but time changes."""
+    knobs = ["model.scan_layers=true", "model.euler_unroll=true"]
+    ps = MotionWeavePolicy(load_config("tiny", knobs[:1]))
+    pr = MotionWeavePolicy(load_config("tiny", [*knobs, "model.scan_unroll=64", "model.dit.scan_unroll=64"]))
+    rng = jax.random.PRNGKey(7)
+    text_s, text_r = (jax.jit(p.init).lower(rng).as_text() for p in (ps, pr))
+    assert text_s.count("stablehlo.while") >= 3  # the ViT's, the decoder's and the DiT's scans
+    assert text_r == text_s
+    obs = {k: jax.numpy.asarray(v) for k, v in pr.fake_obs(1).items()}
+    m = pr.cfg.model
+    x = jax.numpy.zeros((1, m.action_horizon, m.action_dim))
+    direct = jax.jit(lambda r: pr.model.init(r, obs, x, jax.numpy.ones((1,)))["params"])
+    assert direct.lower(rng).as_text().count("stablehlo.while") < text_s.count("stablehlo.while")
+    diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+                                  direct(rng), pr.init(rng))
+    assert max(jax.tree_util.tree_leaves(diff)) <= 1e-6  # the same draws (float rounding aside)
+
+
 @pytest.mark.slow
 def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     """The train step with the towers' and the DiT's scans unrolled (model.scan_unroll and
