@@ -30,6 +30,8 @@
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
 #   SUITE_LAT_ARGS=""                 config overrides for the mw_jax latency (e.g. model.vision.attention_impl=cudnn)
 #   SUITE_JAX_SAMPLERS=stepwise,hoisted  mw_jax sampler forms (policy_latency.py --sampler)
+#   SUITE_JAX_LAT_CAP=150   seconds for the jax_latency part (the unrolled towers' policy,
+#                           model.scan_unroll=28, compiled in 92 s at batch 1 on an H100, run 33)
 #   SUITE_PEER_SAMPLERS=stepwise,hoisted peer sampler forms (peer_torch.py --latency-sampler): both
 #                                     sides run both forms by default, so each row has a like-for-like
 #                                     partner (stepwise: the whole velocity, conditioning included,
@@ -157,7 +159,7 @@ fi
 run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode train --batch "$SUITE_BATCH" \
   --steps "$STEPS" --json "$OUTDIR/peer_train.json"
 
-run_part jax_latency 150 "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
+run_part jax_latency "${SUITE_JAX_LAT_CAP:-150}" "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
   --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "$JAX_SAMPLERS" --json "$OUTDIR/jax_latency.json" \
   ${SUITE_LAT_ARGS:-}
 
