@@ -116,8 +116,11 @@ def test_pallas_flash_attention_equals_xla(t):
 
     xla = lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale)  # noqa: E731
     pal = lambda q, k, v: pallas_self_attention(q, k, v, scale, block=16)  # noqa: E731
-    ref = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2))(q, k, v)
-    got = jax.jit(jax.value_and_grad(lambda *a: loss(pal, *a), argnums=(0, 1, 2)))(q, k, v)
+    # float32 products in both (a GPU's default is TF32 for XLA and Triton alike: 0.3% apart at
+    # t=17 on an H200, run 34's options_tests)
+    with jax.default_matmul_precision("highest"):
+        ref = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2))(q, k, v)
+        got = jax.jit(jax.value_and_grad(lambda *a: loss(pal, *a), argnums=(0, 1, 2)))(q, k, v)
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5, atol=1e-5)
     for a, b in zip(ref[1], got[1]):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)

@@ -13,6 +13,8 @@ from mw_jax.config import ConfigError, load_config
 from mw_jax.decoder import Qwen2Decoder
 from mw_jax.vlm import position_ids_from_mask
 
+from bf16_error import assert_as_close_as_the_reference, relative_error  # noqa: E402
+
 ON_GPU = jax.default_backend() == "gpu"
 # left padding of different lengths, no padding, and a hole in the middle (the packing must
 # keep the valid tokens' order for any mask, not only for left padding)
@@ -83,18 +85,56 @@ def test_cudnn_setting_reaches_jax():
         _decoder("cudnn", False, jnp.bfloat16).apply(params, x, mask, pos)
 
 
+def _bf16_results(dec, params, x, mask, pos, m, attend_mask=None):
+    """(h at the valid positions, grads of _valid_loss) of ``dec`` in float32 numpy; the
+    attention sees ``attend_mask`` (default: the real mask), the loss the real one."""
+    seen = mask if attend_mask is None else attend_mask
+    h = np.asarray(jax.jit(dec.apply)(params, x, seen, pos), np.float32)[m]
+
+    def loss(p):
+        h = dec.apply(p, x, seen, pos).astype(jnp.float32)
+        return jnp.sum(jnp.where(mask[..., None], jnp.sin(h), 0.0))
+
+    return h, jax.jit(jax.grad(loss))(params)
+
+
+def _check_bf16_kernel(impl, scan, length, attend_mask=None):
+    """The decoder with ``impl`` in bfloat16 against the masked bfloat16 decoder, both measured
+    from the masked float32 one (tests/bf16_error.py): outputs at the valid positions and every
+    parameter gradient."""
+    x, mask, pos, m = _inputs(length)
+    truth_dec = _decoder(None, scan)
+    params = truth_dec.init(jax.random.key(0), x, mask, pos)
+    truth = _bf16_results(truth_dec, params, x, mask, pos, m)
+    ref = _bf16_results(_decoder(None, scan, jnp.bfloat16), params, x, mask, pos, m)
+    got = _bf16_results(_decoder(impl, scan, jnp.bfloat16), params, x, mask, pos, m, attend_mask)
+    assert relative_error(ref[0], truth[0]) > 0  # bfloat16 really rounds here
+    assert_as_close_as_the_reference(got[0], ref[0], truth[0], f"{impl} output")
+    assert_as_close_as_the_reference(got[1], ref[1], truth[1], f"{impl} grad ")
+
+
+@pytest.mark.parametrize("scan,length", [(False, 9), (True, 10)])
+def test_packed_bf16_decoder_is_as_close_to_float32_as_the_masked_one(scan, length):
+    """The bf16 check the cuDNN kernel gets on a GPU, with the packed XLA path: it runs here."""
+    _check_bf16_kernel("xla", scan, length)
+
+
+def test_bf16_check_fails_for_a_wrong_mask():
+    """The bound of _check_bf16_kernel is tight enough to catch the pads seen: the plain causal
+    mask on the unpacked rows (everything valid) is refused, by the gradients (a relative error
+    of ~0.50 against a bound of ~0.04; the outputs, mostly the residual stream, move ~1.2%,
+    inside their bound)."""
+    x, mask, _, _ = _inputs()
+    with pytest.raises(AssertionError, match="None grad .*relative error"):
+        _check_bf16_kernel(None, False, MASK.shape[1], attend_mask=jnp.ones_like(mask))
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not ON_GPU, reason="needs a CUDA device")
 @pytest.mark.parametrize("length", [10, 9])
 @pytest.mark.parametrize("scan", [False, True])
 def test_cudnn_decoder_matches_the_masked_one(scan, length):
-    x, mask, pos, m = _inputs(length)
-    ref, cud = _decoder(None, scan, jnp.bfloat16), _decoder("cudnn", scan, jnp.bfloat16)
-    params = ref.init(jax.random.key(0), x, mask, pos)
-    h_ref = np.asarray(jax.jit(ref.apply)(params, x, mask, pos), np.float32)
-    h_cud = np.asarray(jax.jit(cud.apply)(params, x, mask, pos), np.float32)
-    np.testing.assert_allclose(h_cud[m], h_ref[m], rtol=5e-2, atol=5e-2)
-    g_ref = jax.jit(jax.grad(lambda p: _valid_loss(ref, p, x, mask, pos)))(params)
-    g_cud = jax.jit(jax.grad(lambda p: _valid_loss(cud, p, x, mask, pos)))(params)
-    for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_cud)):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0.1, atol=2e-3 * float(np.abs(a).max()) + 1e-6)
+    """cuDNN's fused causal kernel on the packed rows, bfloat16: as close to the float32 masked
+    decoder as XLA's bfloat16 masked attention is (an elementwise bound failed on an H200 for
+    every parametrisation, run 34: the two bf16 kernels round differently)."""
+    _check_bf16_kernel("cudnn", scan, length)

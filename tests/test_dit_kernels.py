@@ -21,6 +21,8 @@ from mw_jax.config import ConfigError, load_config
 from mw_jax.dit import ActionDiT, layer_norm
 from mw_jax.vision import CUDNN_ATTENTION_FWD, _sub_jaxprs
 
+from bf16_error import assert_as_close_as_the_reference, relative_error  # noqa: E402
+
 ON_GPU = jax.default_backend() == "gpu"
 B, N_CTX = 2, 3  # 3 context tokens + the horizon's 4 action tokens: an odd sequence (7)
 
@@ -129,24 +131,49 @@ def test_config_checks_the_dit_kernel():
     assert load_config("full", ["model.dit.attention_impl=cudnn"]).model.dit.attention_impl == "cudnn"
 
 
+def _check_bf16_kernel(impl, spoil=None):
+    """The DiT with ``impl`` in bfloat16 against attend in bfloat16, both measured from attend in
+    float32 on the same (random) params (tests/bf16_error.py): the loss and every gradient.
+    ``spoil`` (params -> params) alters what the ``impl`` side is given (the check's own test)."""
+    truth_dit, m = _dit(None, jnp.float32)
+    args = _inputs(m)
+    params = _random_params(truth_dit, args)
+
+    def value_and_grad(dit, p=params):
+        return jax.jit(jax.value_and_grad(lambda p: jnp.mean(jnp.square(dit.apply(p, *args)))))(p)
+
+    truth = value_and_grad(truth_dit)
+    ref = value_and_grad(_dit(None, jnp.bfloat16)[0])
+    got = value_and_grad(_dit(impl, jnp.bfloat16)[0], params if spoil is None else spoil(params))
+    assert relative_error(ref[0], truth[0]) > 0  # bfloat16 really rounds here
+    assert_as_close_as_the_reference(got[0], ref[0], truth[0], f"{impl} loss")
+    assert_as_close_as_the_reference(got[1], ref[1], truth[1], f"{impl} grad ")
+
+
+def test_xla_kernel_in_bf16_is_as_close_to_float32_as_attend():
+    """The bf16 check the cuDNN kernel gets on a GPU, with the "xla" kernel: it runs here."""
+    _check_bf16_kernel("xla")
+
+
+def test_bf16_check_fails_for_attention_that_ignores_its_scores():
+    """The check can fail: with every query kernel and bias zeroed (uniform attention weights,
+    as a kernel that dropped q.k would give) it is refused, the loss already (on CPU a relative
+    error of 0.60 against a bound of 0.02; the gradients' reach 1.9)."""
+    def zero_queries(params):
+        return jax.tree_util.tree_map_with_path(
+            lambda path, a: a * 0 if "query" in jax.tree_util.keystr(path) else a, params)
+
+    with pytest.raises(AssertionError, match="xla loss: relative error"):
+        _check_bf16_kernel("xla", zero_queries)
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not ON_GPU, reason="needs a CUDA device")
 def test_cudnn_kernel_matches_the_default_on_a_gpu():
-    """bfloat16 compute: cuDNN's fused attention against attend, forward and gradients."""
-    ref, m = _dit(None, jnp.bfloat16)
-    cud, _ = _dit("cudnn", jnp.bfloat16)
-    args = _inputs(m)
-    params = _random_params(ref, args)
-
-    def loss(dit, p):
-        return jnp.mean(jnp.square(dit.apply(p, *args)))
-
-    va, ga = jax.jit(jax.value_and_grad(lambda p: loss(ref, p)))(params)
-    vb, gb = jax.jit(jax.value_and_grad(lambda p: loss(cud, p)))(params)
-    np.testing.assert_allclose(float(vb), float(va), rtol=2e-2)
-    for a, b in zip(jax.tree_util.tree_leaves(ga), jax.tree_util.tree_leaves(gb)):
-        a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-        assert np.linalg.norm(b - a) <= 5e-2 * np.linalg.norm(a) + 1e-6
+    """bfloat16 compute: cuDNN's fused attention as close to float32 attend, loss and gradients,
+    as bfloat16 attend is (a per-leaf bound of 5% of the bf16 reference's norm failed on an H200,
+    run 34: a leaf of norm ~0.02 was 0.0012 apart)."""
+    _check_bf16_kernel("cudnn")
 
 
 def test_layer_norm_matches_flax():
