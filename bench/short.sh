@@ -155,7 +155,8 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels ;;
     options_tests)
-      part test_remat_attention 180 "$PY" -m pytest -q -x tests/test_remat_attention.py tests/test_attention_impl.py \
+      # no -x, and -rf: run 34's -x stopped at the first failure and hid five more
+      part test_remat_attention 240 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
         tests/test_decoder_attention.py tests/test_dit_kernels.py ;;
     decoder_cudnn)
       profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn
