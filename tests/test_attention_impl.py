@@ -14,6 +14,19 @@ from mw_jax.vision import InternViT
 ON_GPU = jax.default_backend() == "gpu"
 
 
+@pytest.fixture(autouse=True)
+def _float32_products_on_a_gpu(request):
+    """The float32 checks here (every test not marked gpu) compare programs that must agree to
+    ~1e-5, as they do on a CPU. A GPU computes float32 products in TF32 by default, XLA's and
+    Triton's alike, ~1e-3 apart: run 34 found the Pallas check 0.3% off on an H200. So on a GPU
+    they run with full float32 products; the bf16 checks marked gpu keep the default."""
+    if ON_GPU and request.node.get_closest_marker("gpu") is None:
+        with jax.default_matmul_precision("highest"):
+            yield
+    else:
+        yield
+
+
 def _vit(impl, dtype=jnp.bfloat16, scan=False):
     cfg = load_config("tiny").model.vision
     return InternViT(dataclasses.replace(cfg, attention_impl=impl), dtype=dtype, remat="full", scan=scan), cfg
@@ -116,11 +129,8 @@ def test_pallas_flash_attention_equals_xla(t):
 
     xla = lambda q, k, v: jax.nn.dot_product_attention(q, k, v, scale=scale)  # noqa: E731
     pal = lambda q, k, v: pallas_self_attention(q, k, v, scale, block=16)  # noqa: E731
-    # float32 products in both (a GPU's default is TF32 for XLA and Triton alike: 0.3% apart at
-    # t=17 on an H200, run 34's options_tests)
-    with jax.default_matmul_precision("highest"):
-        ref = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2))(q, k, v)
-        got = jax.jit(jax.value_and_grad(lambda *a: loss(pal, *a), argnums=(0, 1, 2)))(q, k, v)
+    ref = jax.value_and_grad(lambda *a: loss(xla, *a), argnums=(0, 1, 2))(q, k, v)
+    got = jax.jit(jax.value_and_grad(lambda *a: loss(pal, *a), argnums=(0, 1, 2)))(q, k, v)
     np.testing.assert_allclose(float(got[0]), float(ref[0]), rtol=1e-5, atol=1e-5)
     for a, b in zip(ref[1], got[1]):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-5)
