@@ -23,22 +23,14 @@ def relative_error(got, truth) -> float:
     return diff / norm if norm > 0 else diff
 
 
-def bound(ref_error: float, factor: float = 2.0, slack: float = 0.02) -> float:
-    return factor * ref_error + slack
-
-
 def assert_as_close_as_the_reference(got, ref, truth, what: str, factor: float = 2.0, slack: float = 0.02):
     """Each leaf of ``got`` (the kernel, bf16) is within ``factor`` x the relative error of the
-    same leaf of ``ref`` (the reference kernel, bf16) from ``truth`` (float32), plus ``slack``.
-    Returns the largest ratio error / bound seen (< 1 when the check passes)."""
+    same leaf of ``ref`` (the reference kernel, bf16) from ``truth`` (float32), plus ``slack``."""
     paths = jax.tree_util.tree_leaves_with_path(truth)
-    worst = 0.0
     for (path, t), g, r in zip(paths, jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref)):
         if not np.any(np.asarray(t)) and not np.any(np.asarray(g)):
             continue  # a leaf the loss does not reach (e.g. an unused embedding)
         e_got, e_ref = relative_error(g, t), relative_error(r, t)
-        b = bound(e_ref, factor, slack)
-        worst = max(worst, e_got / b)
+        b = factor * e_ref + slack
         assert e_got <= b, (f"{what}{jax.tree_util.keystr(path)}: relative error {e_got:.4f} from "
                             f"float32, the bf16 reference's {e_ref:.4f} (bound {b:.4f})")
-    return worst

@@ -36,8 +36,9 @@ def _inputs(length=MASK.shape[1]):
     return x, mask, position_ids_from_mask(mask), m
 
 
-def _valid_loss(dec, params, x, mask, pos):
-    h = dec.apply(params, x, mask, pos).astype(jnp.float32)
+def _valid_loss(dec, params, x, mask, pos, attend_mask=None):
+    """A loss of the valid positions' outputs; the attention sees ``attend_mask`` (default: mask)."""
+    h = dec.apply(params, x, mask if attend_mask is None else attend_mask, pos).astype(jnp.float32)
     return jnp.sum(jnp.where(mask[..., None], jnp.sin(h), 0.0))
 
 
@@ -90,12 +91,7 @@ def _bf16_results(dec, params, x, mask, pos, m, attend_mask=None):
     attention sees ``attend_mask`` (default: the real mask), the loss the real one."""
     seen = mask if attend_mask is None else attend_mask
     h = np.asarray(jax.jit(dec.apply)(params, x, seen, pos), np.float32)[m]
-
-    def loss(p):
-        h = dec.apply(p, x, seen, pos).astype(jnp.float32)
-        return jnp.sum(jnp.where(mask[..., None], jnp.sin(h), 0.0))
-
-    return h, jax.jit(jax.grad(loss))(params)
+    return h, jax.jit(jax.grad(lambda p: _valid_loss(dec, p, x, mask, pos, attend_mask)))(params)
 
 
 def _check_bf16_kernel(impl, scan, length, attend_mask=None):
@@ -124,9 +120,8 @@ def test_bf16_check_fails_for_a_wrong_mask():
     mask on the unpacked rows (everything valid) is refused, by the gradients (a relative error
     of ~0.50 against a bound of ~0.04; the outputs, mostly the residual stream, move ~1.2%,
     inside their bound)."""
-    x, mask, _, _ = _inputs()
     with pytest.raises(AssertionError, match="None grad .*relative error"):
-        _check_bf16_kernel(None, False, MASK.shape[1], attend_mask=jnp.ones_like(mask))
+        _check_bf16_kernel(None, False, MASK.shape[1], attend_mask=jnp.ones(MASK.shape, bool))
 
 
 @pytest.mark.gpu
