@@ -200,7 +200,7 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         --remat dots_attn --batch "$B" --steps 20 --timeout 145 $BEST_STEP ;;
     best_unrolled)  # part best, no while loop: the towers' and the DiT's scans unrolled (same params)
       part train_step_best_unrolled 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
-        --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
+        --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled) $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \
