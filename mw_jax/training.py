@@ -201,6 +201,21 @@ def global_norm(tree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
 
 
+def stacks_unrolled_grads(model_cfg) -> bool:
+    """Whether the step's gradients of the scanned towers' stacked weights arrive as slices.
+
+    With ``model.scan_layers`` and a scan unrolled (``model.scan_unroll`` or
+    ``model.dit.scan_unroll`` > 1), each layer's gradient is its own array and the stack's
+    gradient their ``concatenate``. XLA fuses that concatenate into every consumer: the AdamW
+    update and the norms, each then indexing 12 to 28 operands per element. On an H200 (run 35,
+    the thirty-fifth session's profile of ``best_unrolled``) those fusions took 38.5 ms a step
+    against the scanned step's 15.1 ms for the same update (the decoder's up/gate kernels alone
+    7.35 ms a call, at 1.2 TB/s). :func:`make_train_step` materialises the gradients once, behind
+    an optimisation barrier, in that case only.
+    """
+    return bool(model_cfg.scan_layers) and max(model_cfg.scan_unroll, model_cfg.dit.scan_unroll) > 1
+
+
 def all_finite(tree) -> jax.Array:
     leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree)
               if jnp.issubdtype(x.dtype, jnp.inexact)]
@@ -259,6 +274,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     shd.check_batch_size(cfg.train.batch_size, mesh)
     tx, schedule = make_optimizer(cfg.train)
     grad_fn = make_grad_fn(policy, cfg)
+    materialise_grads = stacks_unrolled_grads(cfg.model)
 
     def state_from_params(params, rng):
         params = _as_float32(params)
@@ -281,6 +297,8 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             step_rng = jax.random.fold_in(state.rng, state.step)
             (loss, metrics), grads = grad_fn(state.params, batch, step_rng)
             grads = jax.lax.with_sharding_constraint(grads, param_shardings)
+            if materialise_grads:  # the stacks' gradients written once (stacks_unrolled_grads)
+                grads = jax.lax.optimization_barrier(grads)
             updates, opt_state = tx.update(grads, state.opt_state, state.params)
             params = optax.apply_updates(state.params, updates)
             metrics = dict(metrics)

@@ -18,11 +18,12 @@ FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
 RULES = shd.fsdp_rules(min_size=256)
 
 
-def _pair(*overrides):
+def _pair(*overrides, scanned=()):
+    """(unscanned, scanned) tiny policies; ``scanned`` overrides the second only."""
     # lr 1e-5 as in test_sharding: Adam's first step is ~lr * sign(g), so a larger rate
     # turns float noise in near-zero gradients into parameter differences
     cu = load_config("tiny", ["train.learning_rate=1e-5", *overrides])
-    cs = load_config("tiny", ["train.learning_rate=1e-5", "model.scan_layers=true", *overrides])
+    cs = load_config("tiny", ["train.learning_rate=1e-5", "model.scan_layers=true", *overrides, *scanned])
     return MotionWeavePolicy(cu), MotionWeavePolicy(cs)
 
 
@@ -58,11 +59,15 @@ def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("remat", ["full"])  # the full config's policy (none: the same code path without nn.remat)
-def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat):
+@pytest.mark.parametrize("scan_unroll", [1, 64])  # 64: no loop left, the gradients behind a barrier
+def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat, scan_unroll):
     """One AdamW step of the scanned model on a 2x4 mesh == the unrolled model's on 1 device
     (fp32, <= 1e-5), from the same random parameters (a real init zeroes the DiT's and HRC's
-    gradients, tests/random_params.py); the layer axis of every stacked leaf is whole."""
-    pu, ps = _pair(f"model.remat={remat}")
+    gradients, tests/random_params.py); the layer axis of every stacked leaf is whole. With
+    the scans unrolled too (scan_unroll=64), the sharded step's gradients pass the optimisation
+    barrier of training.stacks_unrolled_grads."""
+    pu, ps = _pair(f"model.remat={remat}", scanned=[f"model.scan_unroll={scan_unroll}",
+                                                      f"model.dit.scan_unroll={scan_unroll}"])
     batch = pu.fake_batch(pu.cfg.train.batch_size, seed=0)
     ts_u = training.make_train_step(pu, pu.cfg, shd.make_mesh(1, 1, jax.devices()[:1]), RULES, FAST_CPU_COMPILE)
     mesh = shd.make_mesh(2, 4)
@@ -171,7 +176,8 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     """The train step with the towers' and the DiT's scans unrolled (model.scan_unroll and
     model.dit.scan_unroll >= depth, bench/short.sh's best_unrolled) is the scanned step: same
     parameter layout, one AdamW step to the same parameters and metrics (fp32, <= 1e-5), and
-    no while loop over layers in its program."""
+    no while loop over layers in its program. Only the unrolled step puts its gradients behind
+    an optimisation barrier (training.stacks_unrolled_grads), and the values show it is one."""
     base = ["train.learning_rate=1e-5", "model.scan_layers=true", "model.remat=dots_attn"]
     ps = MotionWeavePolicy(load_config("tiny", base))
     pr = MotionWeavePolicy(load_config("tiny", [*base, "model.scan_unroll=64", "model.dit.scan_unroll=64"]))
@@ -183,11 +189,13 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     for name, pol in (("scanned", ps), ("unrolled", pr)):
         ts = training.make_train_step(pol, pol.cfg, mesh, RULES, FAST_CPU_COMPILE)
         state = ts.init_from_params(params, rng)
-        loops = ts.step.lower(state, ts.shard(batch)).as_text().count("stablehlo.while")
+        text = ts.step.lower(state, ts.shard(batch)).as_text()
+        loops = text.count("stablehlo.while"), text.count("stablehlo.optimization_barrier")
         new_state, metrics = ts.step(state, ts.shard(batch))
         out[name] = loops, _host(new_state.params), {k: float(v) for k, v in metrics.items()}
     (loops_s, params_s, met_s), (loops_r, params_r, met_r) = out["scanned"], out["unrolled"]
-    assert loops_s - loops_r == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
+    assert loops_s[0] - loops_r[0] == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
+    assert loops_r[1] == loops_s[1] + 1  # the gradients' barrier, in the unrolled step only
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
         assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
     assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)
