@@ -39,7 +39,7 @@
 #      plus the 22.3 GiB of parameters and moments, too much for 80 GB and not for 141.
 #      options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
 #      train.cast_params=bf16_kernels. options_tests: tests/test_remat_attention.py,
-#      test_attention_impl.py, test_decoder_attention.py and test_dit_kernels.py on the GPU's jax (their GPU-only
+#      test_attention_impl.py, test_decoder_attention.py, test_dit_kernels.py and test_bf16_error.py on the GPU's jax (GPU-only
 #      cuDNN/Pallas checks cover the tower padding and the decoder's packed rows; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
 #   0b. decoder_cudnn: the train step (remat=dots, 2-step profile) and policy latency with the
@@ -155,9 +155,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels ;;
     options_tests)
-      # no -x, and -rf: run 34's -x stopped at the first failure and hid five more
-      part test_remat_attention 240 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
-        tests/test_decoder_attention.py tests/test_dit_kernels.py ;;
+      # no -x, and -rf: run 34's -x stopped at the first failure and hid five more. 330 s: the
+      # 47 tests took 216 s of pytest on one H200 (run 35) and did not finish in 240 s on another
+      part test_remat_attention 330 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
+        tests/test_decoder_attention.py tests/test_dit_kernels.py tests/test_bf16_error.py ;;
     decoder_cudnn)
       profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn
       part latency_decoder_cudnn 110 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
