@@ -149,9 +149,11 @@ def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     assert scripts == ["bench/train_step.py"] * 2 + ["bench/policy_latency.py"] * 2
     calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
     args = [c[0].split() for c in calls]
-    # the step: the best step's args (less its profile), the towers' and the DiT's scans unrolled
+    # the step: the best step's args (its 2-step profile too, since run 35), the towers' and the
+    # DiT's scans unrolled
     assert set(args[1]) - set(args[0]) == {"model.scan_unroll=28", "model.dit.scan_unroll=12", "325"}
-    assert set(args[0]) - set(args[1]) == {"--profile-steps", "2", "145"}  # and its child's longer timeout
+    assert set(args[0]) - set(args[1]) == {"145"}  # and its child's longer timeout
+    assert args[1][args[1].index("--profile-steps") + 1] == "2"
     # the policy: the best policy's args (the DiT already unrolled) with the towers unrolled too
     json_less = [{a for a in x if not a.endswith(".json")} for x in args[2:]]  # each part its own --json
     assert json_less[1] - json_less[0] == {"model.scan_unroll=28"} and json_less[0] <= json_less[1]
