@@ -20,7 +20,9 @@ counted as often as its trip count runs it): the instructions that launch work o
 by what their operand is (a parameter, a constant, a broadcast of zeros...); the async fusions,
 by the computation they run in and what they fuse, with the bytes they write (a fusion of a
 dynamic slice alone runs as a ``MemcpyD2D`` on the card; an in-place dynamic-update-slice writes
-only its update); and XLA's buffer assignment (arguments, outputs, temporaries). That is the
+only its update); the fusions that concatenate 8 or more operands inside (with the scans
+unrolled, a gradient stack that AdamW's fusion reads layer by layer; docs/PERFORMANCE.md, run
+35); and XLA's buffer assignment (arguments, outputs, temporaries). That is the
 CPU-side check of the GPU profiles' kernel and ``MemcpyD2D`` counts (docs/PERFORMANCE.md,
 "The GPU compile without a GPU"). ``probe`` compiles a 4-layer tower scanned and unrolled, the
 smallest case of the towers' weight-slice memcpys.
@@ -288,11 +290,21 @@ def loop_multipliers(comps: dict[str, list[dict]], entry: str) -> dict[str, int]
     return mult
 
 
+CONCAT_MIN = 8  # operands of a fused concatenate worth listing (an unrolled tower's stack)
+
+
+def _widest_concat(fused: list[dict]) -> int:
+    """The most operands any ``concatenate`` of a fused computation joins (0: none)."""
+    return max((len(_OPERAND.findall(i["args"].split(")")[0])) for i in fused if i["op"] == "concatenate"),
+               default=0)
+
+
 def census(hlo_text: str) -> dict:
     """Launches and copies per call of a compiled GPU program (see the module docstring)."""
     comps, entry = parse_computations(hlo_text)
     mult = loop_multipliers(comps, entry)
     launches = collections.Counter()
+    concats = []  # fusions that concatenate >= CONCAT_MIN operands
     copies = []
     slices = []  # async fusions: what they fuse, the bytes they write
     loops = []
@@ -305,6 +317,13 @@ def census(hlo_text: str) -> dict:
             if ins["op"] == "while":
                 loops.append({"in": c, "body": _attr(ins["line"], "body"), "trips": _trip_count(ins["line"]),
                               "runs": n})
+            if ins["op"] == "fusion":
+                fused = comps.get(_attr(ins["line"], "calls") or "", [])
+                width = _widest_concat(fused)
+                if width >= CONCAT_MIN:
+                    concats.append({"name": ins["name"], "kind": _attr(ins["line"], "kind") or "?",
+                                    "operands": width, "reduces": any(i["op"] == "reduce" for i in fused),
+                                    "runs": n})
             if kind == "async fusion":
                 called = _attr(ins["line"], "calls") or ""
                 root_ops = {i["op"] for i in comps.get(called, [])} - {"parameter", "constant", "bitcast", "tuple"}
@@ -320,7 +339,7 @@ def census(hlo_text: str) -> dict:
                 copies.append({"computation": c, "name": ins["name"], "type": ins["type"].split("{")[0],
                                "bytes": _bytes(ins["type"]), "operand": what, "runs": n})
     return {"entry": entry, "launches": launches, "copies": copies, "async": slices, "loops": loops,
-            "multipliers": mult}
+            "multipliers": mult, "concats": concats}
 
 
 def _grouped(items: list[dict], key) -> tuple[int, float, list[str]]:
@@ -355,6 +374,13 @@ def format_census(c: dict, top: int) -> str:
     out.append(f"\nasync fusions per call (each a MemcpyD2D where it fuses only a slice): {n}, {mb:.1f} MB written")
     out.append("| computation | fused ops | per call | MB |\n|---|---|---:|---:|")
     out += rows
+    by = collections.Counter((cc["kind"], cc["operands"], cc["reduces"]) for cc in c["concats"]
+                             for _ in range(cc["runs"]))
+    out.append(f"\nfusions that concatenate >= {CONCAT_MIN} operands, per call: {sum(by.values())} (with the "
+               f"scans unrolled, a gradient stack read piecewise by its consumer; a reduce inside: AdamW's)")
+    out.append("| fusion kind | operands | reduces | per call |\n|---|---:|---|---:|")
+    for (kind, width, red), v in sorted(by.items()):
+        out.append(f"| {kind} | {width} | {'yes' if red else 'no'} | {v} |")
     out.append(f"\nlargest copies (bytes x runs), top {top}")
     out.append("| computation | copy | type | operand | runs | MB per call |\n|---|---|---|---|---:|---:|")
     for cp in sorted(c["copies"], key=lambda r: -r["bytes"] * r["runs"])[:top]:

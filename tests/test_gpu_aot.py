@@ -107,3 +107,43 @@ def test_live_deviceless_compile_of_the_probe_matches_the_fixtures():
     devices = gpu_aot.gpu_devices("h100")
     _check_scanned(gpu_aot.census(gpu_aot.compile_probe(devices, unrolled=False).as_text()))
     _check_unrolled(gpu_aot.census(gpu_aot.compile_probe(devices, unrolled=True).as_text()))
+
+
+_CONCAT_HLO = """HloModule m
+
+%fused_update (p0: f32[9,4], p1: bf16[4], p2: bf16[4], p3: bf16[4], p4: bf16[4], p5: bf16[4], p6: bf16[4], p7: bf16[4], p8: bf16[4], p9: bf16[4]) -> (f32[9], f32[9,4]) {
+  %p0 = f32[9,4]{1,0} parameter(0)
+  %p1 = bf16[4]{0} parameter(1)
+  %b1 = bf16[1,4]{1,0} bitcast(%p1)
+  %concatenate.1 = bf16[9,4]{1,0} concatenate(%b1, %b1, %b1, %b1, %b1, %b1, %b1, %b1, %b1), dimensions={0}
+  %convert.1 = f32[9,4]{1,0} convert(%concatenate.1)
+  %add.1 = f32[9,4]{1,0} add(%p0, %convert.1)
+  %c = f32[] constant(0)
+  %reduce.1 = f32[9]{0} reduce(%add.1, %c), dimensions={1}, to_apply=%sum
+  ROOT %tuple.1 = (f32[9]{0}, f32[9,4]{1,0}) tuple(%reduce.1, %add.1)
+}
+
+%fused_small (q0: bf16[4], q1: bf16[4]) -> bf16[2,4] {
+  %q0 = bf16[4]{0} parameter(0)
+  %q1 = bf16[4]{0} parameter(1)
+  %e0 = bf16[1,4]{1,0} bitcast(%q0)
+  %e1 = bf16[1,4]{1,0} bitcast(%q1)
+  ROOT %concatenate.2 = bf16[2,4]{1,0} concatenate(%e0, %e1), dimensions={0}
+}
+
+ENTRY %main (a: f32[9,4], g: bf16[4]) -> (f32[9], f32[9,4]) {
+  %a = f32[9,4]{1,0} parameter(0)
+  %g = bf16[4]{0} parameter(1)
+  %small = bf16[2,4]{1,0} fusion(%g, %g), kind=kLoop, calls=%fused_small
+  ROOT %update = (f32[9]{0}, f32[9,4]{1,0}) fusion(%a, %g, %g, %g, %g, %g, %g, %g, %g, %g), kind=kInput, calls=%fused_update
+}
+"""
+
+
+def test_census_lists_fusions_that_read_a_stack_piecewise():
+    """The unrolled step's symptom (docs/PERFORMANCE.md, run 35): an AdamW-and-norm fusion that
+    concatenates a stack's per-layer gradients inside. A 9-operand concatenate with a reduce is
+    listed; a 2-operand one is not."""
+    c = gpu_aot.census(_CONCAT_HLO)
+    assert c["concats"] == [{"name": "update", "kind": "kInput", "operands": 9, "reduces": True, "runs": 1}]
+    assert "| kInput | 9 | yes | 1 |" in gpu_aot.format_census(c, 3)
