@@ -208,8 +208,8 @@ def stacks_unrolled_grads(model_cfg) -> bool:
     ``model.dit.scan_unroll`` > 1), each layer's gradient is its own array and the stack's
     gradient their ``concatenate``. XLA fuses that concatenate into every consumer: the AdamW
     update and the norms, each then indexing 12 to 28 operands per element. On an H200 (run 35,
-    the thirty-fifth session's profile of ``best_unrolled``) those fusions took 38.5 ms a step
-    against the scanned step's 15.1 ms for the same update (the decoder's up/gate kernels alone
+    the thirty-fifth session's profile of ``best_unrolled``) the optimizer took 38.6 ms a step
+    against the scanned step's 15.2 ms for the same update (the decoder's up/gate kernels alone
     7.35 ms a call, at 1.2 TB/s). :func:`make_train_step` materialises the gradients once, behind
     an optimisation barrier, in that case only.
     """

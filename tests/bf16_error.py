@@ -11,10 +11,9 @@ leaf by leaf (by norm), by a multiple of the reference's plus a slack.
 
 One kind of leaf is left out: the key bias of attention without rotary positions (the DiT's).
 Its gradient is zero analytically (the softmax ignores a shift shared by every key, and q.b_k
-is one), so the float32 value is
-rounding noise and a relative error of it measures nothing: on an H200 (thirty-fifth session)
-the DiT's cuDNN key-bias gradient was 54.7 x its float32 noise, bf16 XLA's 8.5 x. The check
-asserts instead that the float32 value is negligible beside the query bias's of the same layer,
+is one), so the float32 value is rounding noise and a relative error of it measures nothing:
+on an H200 (thirty-fifth session) the DiT's cuDNN key-bias gradient was 54.7 x its float32
+noise off, bf16 XLA's 8.5 x. The check asserts instead that the float32 value is negligible beside the query bias's of the same layer,
 so a model whose key bias did matter would not be skipped silently. (The decoder's k_proj bias
 is rotated with its key, so its gradient is not zero: the rule is refused there, 0.023 beside
 the q_proj bias's 0.055, and the decoder's key biases are measured like any other leaf.)
