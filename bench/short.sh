@@ -77,7 +77,13 @@
 #      bench/hlo_traffic.py on those compiles (twenty-fifth session) it moves 263.8 GB a step through
 #      HBM against the scanned step's 379.2, with the closed-form GELU backward of 98d15cc, which
 #      also brings its temporaries to 26.3 GiB. Not in the default parts; SHORT_PARTS="best
-#      best_unrolled" is the A/B on one machine
+#      best_unrolled" is the A/B on one machine. Since run 35 it profiles 2 steps (its first
+#      profile: AdamW 38.6 ms a step against the scanned step's 15.2, the gradient stacks'
+#      concatenates fused into the update), and since 78f11b8 its gradients pass an
+#      optimisation barrier first (training.stacks_unrolled_grads)
+#   0g'. best_unrolled_nobarrier: part best_unrolled without that barrier
+#      (TRAIN_STEP_GRADS_BARRIER=off; no profile): SHORT_PARTS="best_unrolled best_unrolled_nobarrier"
+#      times what the barrier does on one machine. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -202,6 +208,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
     best_unrolled)  # part best, no while loop: the towers' and the DiT's scans unrolled (same params)
       part train_step_best_unrolled 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
         --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled) $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
+    best_unrolled_nobarrier)  # part best_unrolled without its gradients' optimisation barrier: its A/B
+      TRAIN_STEP_GRADS_BARRIER=off part train_step_best_unrolled_nobarrier 330 "$PY" bench/train_step.py \
+        --config "$CONFIG" --remat dots_attn --batch "$B" --steps 20 --timeout 325 \
+        $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

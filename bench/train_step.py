@@ -216,10 +216,16 @@ def run_child(args) -> dict:
     if cfg.train.mu_dtype != "float32" and os.environ.get("TRAIN_STEP_ADAM") == "optax":
         use_optax_adam()
         result["adam"] = "optax.scale_by_adam"
+    # TRAIN_STEP_GRADS_BARRIER=off: the unrolled step without its gradients' barrier, the A/B
+    # of bench/short.sh's part best_unrolled_nobarrier (training.stacks_unrolled_grads)
+    barrier = None
+    if os.environ.get("TRAIN_STEP_GRADS_BARRIER") == "off":
+        barrier = False
+        result["grads_barrier"] = "off"
     policy = MotionWeavePolicy(cfg)
     mesh = shd.mesh_from_config(cfg.train)
     result["mesh"] = dict(mesh.shape)
-    ts = training.make_train_step(policy, cfg, mesh)
+    ts = training.make_train_step(policy, cfg, mesh, grads_barrier=barrier)
     n_params = sum(int(x.size) for x in jax.tree_util.tree_leaves(ts.state_shapes.params))
     result["params"] = n_params
     phase(f"{n_params / 1e6:.1f}M parameters; initialising the state on device")
@@ -336,7 +342,8 @@ def print_table(results: list[dict], args) -> None:
     print(f"device: {head.get('device', '?')} x{head.get('num_devices', '?')} ({head.get('platform', '?')}), "
           f"mesh {head.get('mesh')}, config {args.config} {' '.join(args.overrides)}, "
           f"global batch {args.batch}, dtype {head.get('dtype')}, params {head.get('params', 0) / 1e6:.1f} M"
-          + (f", adam {head['adam']} (TRAIN_STEP_ADAM)" if head.get("adam") else ""))
+          + (f", adam {head['adam']} (TRAIN_STEP_ADAM)" if head.get("adam") else "")
+          + (", no gradient barrier (TRAIN_STEP_GRADS_BARRIER=off)" if head.get("grads_barrier") else ""))
     print("versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + f", python {sys.version.split()[0]}")
     if ok:
         r0 = ok[0]

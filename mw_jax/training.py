@@ -261,7 +261,8 @@ class TrainStep:
 
 
 def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = None,
-                    compiler_options: dict[str, Any] | None = None) -> TrainStep:
+                    compiler_options: dict[str, Any] | None = None,
+                    grads_barrier: bool | None = None) -> TrainStep:
     """Sharded init and train step for ``policy`` (``init(rng)``, ``compute_loss(params, batch, rng)``).
 
     ``rules`` place parameters and optimizer state (default :data:`mw_jax.sharding.DEFAULT_RULES`).
@@ -269,12 +270,15 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     makes CPU compiles ~2x faster in tests).
     The step's metrics are the policy's (``loss``, ``act_loss``, ``motion_loss``) plus
     ``grad_norm`` (before clipping), ``param_norm`` and ``lr`` (of the step's update).
+    ``grads_barrier``: put the gradients behind an optimisation barrier before the update; None
+    (the default) does where :func:`stacks_unrolled_grads` says so. False is for benchmarks'
+    A/B (bench/train_step.py's ``TRAIN_STEP_GRADS_BARRIER=off``); the values are the same.
     """
     rules = shd.DEFAULT_RULES if rules is None else rules
     shd.check_batch_size(cfg.train.batch_size, mesh)
     tx, schedule = make_optimizer(cfg.train)
     grad_fn = make_grad_fn(policy, cfg)
-    materialise_grads = stacks_unrolled_grads(cfg.model)
+    materialise_grads = stacks_unrolled_grads(cfg.model) if grads_barrier is None else grads_barrier
 
     def state_from_params(params, rng):
         params = _as_float32(params)

@@ -19,6 +19,7 @@ def _stub(tmp_path):
                     f'if [ "$1" = "-" ]; then exec "{sys.executable}" "$@"; fi\n'
                     f'echo "$*	XLA_FLAGS=${{XLA_FLAGS:-}}" >> "{log}"\n'
                     f'echo "TRAIN_STEP_ADAM=${{TRAIN_STEP_ADAM:-}}" >> "{tmp_path / "env.log"}"\n'
+                    f'echo "TRAIN_STEP_GRADS_BARRIER=${{TRAIN_STEP_GRADS_BARRIER:-}}" >> "{tmp_path / "barrier.log"}"\n'
                     'echo "stub ran $1"\n')  # into the part's log
     stub.chmod(0o755)
     return stub, log
@@ -141,6 +142,16 @@ def test_short_best_optax_is_the_best_step_with_optaxs_own_adam(tmp_path):
     assert set(calls[0]) - set(calls[1]) == {"--profile-steps", "2"}  # otherwise the best step's args
     assert set(calls[1]) <= set(calls[0])
     assert (tmp_path / "env.log").read_text().splitlines() == ["TRAIN_STEP_ADAM=", "TRAIN_STEP_ADAM=optax"]
+
+
+def test_short_best_unrolled_nobarrier_is_best_unrolled_without_the_barrier(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best_unrolled best_unrolled_nobarrier")
+    assert scripts == ["bench/train_step.py"] * 2
+    calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert set(calls[0]) - set(calls[1]) == {"--profile-steps", "2"}  # otherwise the same args
+    assert set(calls[1]) <= set(calls[0])
+    assert (tmp_path / "barrier.log").read_text().splitlines() == [
+        "TRAIN_STEP_GRADS_BARRIER=", "TRAIN_STEP_GRADS_BARRIER=off"]
 
 
 def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
