@@ -91,7 +91,7 @@ def _bf16_results(dec, params, x, mask, pos, m, attend_mask=None):
     attention sees ``attend_mask`` (default: the real mask), the loss the real one."""
     seen = mask if attend_mask is None else attend_mask
     h = np.asarray(jax.jit(dec.apply)(params, x, seen, pos), np.float32)[m]
-    return h, jax.jit(jax.grad(lambda p: _valid_loss(dec, p, x, mask, pos, attend_mask)))(params)
+    return h, jax.jit(jax.grad(lambda p: _valid_loss(dec, p, x, mask, pos, seen)))(params)
 
 
 def _check_bf16_kernel(impl, scan, length, attend_mask=None):

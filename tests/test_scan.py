@@ -190,15 +190,15 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
         ts = training.make_train_step(pol, pol.cfg, mesh, RULES, FAST_CPU_COMPILE)
         state = ts.init_from_params(params, rng)
         text = ts.step.lower(state, ts.shard(batch)).as_text()
-        loops = text.count("stablehlo.while"), text.count("stablehlo.optimization_barrier")
+        counts = text.count("stablehlo.while"), text.count("stablehlo.optimization_barrier")
         new_state, metrics = ts.step(state, ts.shard(batch))
-        out[name] = loops, _host(new_state.params), {k: float(v) for k, v in metrics.items()}
-    (loops_s, params_s, met_s), (loops_r, params_r, met_r) = out["scanned"], out["unrolled"]
-    assert loops_s[0] - loops_r[0] == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
-    assert loops_r[1] == loops_s[1] + 1  # the gradients' barrier, in the unrolled step only
+        out[name] = counts, _host(new_state.params), {k: float(v) for k, v in metrics.items()}
+    ((loops_s, barriers_s), params_s, met_s), ((loops_r, barriers_r), params_r, met_r) = out["scanned"], out["unrolled"]
+    assert loops_s - loops_r == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
+    assert barriers_r == barriers_s + 1  # the gradients' barrier, in the unrolled step only
     off = training.make_train_step(pr, pr.cfg, mesh, RULES, FAST_CPU_COMPILE, grads_barrier=False)
     state = off.init_from_params(params, rng)
-    assert off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier") == loops_s[1]
+    assert off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier") == barriers_s
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
         assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
     assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)
