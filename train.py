@@ -313,9 +313,10 @@ def main(argv=None) -> int:
     latest = ckpt.latest_step() if args.resume else None
     if latest is not None:
         try:
-            state, data_position = ckpt.restore(ts.abstract_state(), latest)
+            state, data_position = ckpt.restore(ts.abstract_saved_state(), latest)
         except ValueError as e:  # orbax: the saved tree is not the config's
             raise UsageError(restore_mismatch(workdir, latest, cfg, e)) from None
+        state = ts.from_saved(state)  # train.state_layout; checkpoints hold the policy's layout
         log.info("resumed from %s at step %d (data position %d)", ckpt.directory, latest, data_position)
         training.truncate_metrics(workdir, latest)
     else:
@@ -324,7 +325,7 @@ def main(argv=None) -> int:
         rng = jax.random.PRNGKey(cfg.train.seed)
         state = ts.init(rng)
         if args.init_from:  # random heads, pretrained VLM; free the random state first
-            params, rng = jax.device_get(state.params), state.rng
+            params, rng = jax.device_get(ts.to_saved(state).params), state.rng
             del state
             params = weights.merge_into_policy(params, vlm_params)
             del vlm_params

@@ -84,6 +84,11 @@
 #   0g'. best_unrolled_nobarrier: part best_unrolled without that barrier
 #      (TRAIN_STEP_GRADS_BARRIER=off; no profile): SHORT_PARTS="best_unrolled best_unrolled_nobarrier"
 #      times what the barrier does on one machine. Not in the default parts
+#   0g''. best_unrolled_per_layer: part best_unrolled with train.state_layout=per_layer (the
+#      thirty-sixth session): the towers' parameters and moments held one array per layer, so the
+#      gradients have no stack to concatenate and need no barrier (run 36's profile of
+#      best_unrolled: those concatenates ~8 ms a step). 2-step profile. Not in the default parts:
+#      SHORT_PARTS="best_unrolled best_unrolled_per_layer" is its A/B on one machine
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -212,6 +217,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       TRAIN_STEP_GRADS_BARRIER=off part train_step_best_unrolled_nobarrier 330 "$PY" bench/train_step.py \
         --config "$CONFIG" --remat dots_attn --batch "$B" --steps 20 --timeout 325 \
         $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
+    best_unrolled_per_layer)  # part best_unrolled with the state one array per layer: no gradient stacks
+      part train_step_best_unrolled_per_layer 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn \
+        --batch "$B" --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled_per_layer) \
+        $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 train.state_layout=per_layer ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

@@ -130,7 +130,7 @@ class Checkpointer:
         """-> (TrainState placed as ``abstract_state``'s shardings say, data_position).
 
         ``abstract_state``: a TrainState of ``jax.ShapeDtypeStruct(shape, dtype, sharding=...)``
-        (``TrainStep.abstract_state()``).
+        (``TrainStep.abstract_saved_state()``).
         """
         step = self.latest_step() if step is None else step
         if step is None:

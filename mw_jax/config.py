@@ -43,15 +43,21 @@ INHERIT_REMAT = "inherit"
 REMAT_TOWERS = ("vision", "decoder", "dit")
 MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
 CAST_PARAMS = ("none", "bf16_kernels")  # train.cast_params
+STATE_LAYOUTS = ("stacked", "per_layer")  # train.state_layout
 
 
 def check_train_options(train) -> None:
-    """ConfigError naming the key and value for an unknown train.mu_dtype or train.cast_params
-    (validate() calls it; so do the optimizer and the grad function, which take a TrainConfig)."""
+    """ConfigError naming the key and value for an unknown train.mu_dtype, train.cast_params or
+    train.state_layout (validate() calls it; so do the optimizer, the grad function and the
+    train step, which take a TrainConfig)."""
     if train.mu_dtype not in MU_DTYPES:
         raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train.mu_dtype!r}")
     if train.cast_params not in CAST_PARAMS:
         raise ConfigError(f"train.cast_params must be 'none' or 'bf16_kernels', got {train.cast_params!r}")
+    if train.state_layout not in STATE_LAYOUTS:
+        raise ConfigError(f"train.state_layout must be 'stacked' or 'per_layer', got {train.state_layout!r}")
+    if int(train.per_layer_min_size) < 0:
+        raise ConfigError(f"train.per_layer_min_size must be >= 0, got {train.per_layer_min_size!r}")
 
 
 # ----------------------------------------------------------------------------- model
@@ -278,6 +284,14 @@ class TrainConfig:
     # single use (mw_jax.param_cast), instead of a cast per scan iteration and another in
     # the remat recompute. Same values; casts nothing unless model.dtype is bfloat16.
     cast_params: str = "none"
+    # how the train step holds the scanned towers' stacked parameters and Adam moments on the
+    # device: "stacked" (default: as the policy and every checkpoint do, one array per stack
+    # with a leading layer axis) or "per_layer" (one array per layer for the leaves of at least
+    # per_layer_min_size elements a layer, mw_jax.scan.split_stacks; the step stacks them for
+    # the forward). Checkpoints are stacked either way. With the scans unrolled it leaves the
+    # gradients no large stack to concatenate (training.make_train_step).
+    state_layout: str = "stacked"
+    per_layer_min_size: int = 65536
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,6 +19,7 @@ from typing import Any
 
 import flax.linen as nn
 import jax
+from flax import traverse_util
 import numpy as np
 
 from mw_jax.sharding import constrain
@@ -101,4 +102,50 @@ def unstack_layers(tree: Any) -> Any:
                 out[f"{STACKS[k]}{i}"] = jax.tree_util.tree_map(lambda a, i=i: a[i], v)
         else:
             out[k] = unstack_layers(v)
+    return out
+
+
+def split_stacks(tree: Any, min_size: int = 0) -> Any:
+    """Scanned -> per-layer layout for the large leaves of each stack: in every ``layers``
+    (``blocks``) dict, the leaves of at least ``min_size`` elements a layer move to
+    ``layers_<i>`` (``block_<i>``) dicts, one array a layer; the smaller ones stay stacked under
+    ``layers``. ``min_size=0`` splits every leaf (:func:`unstack_layers`). :func:`join_stacks`
+    inverts it. Works on nested dicts of jax or numpy arrays or ShapeDtypeStructs."""
+    if not isinstance(tree, dict):
+        return tree
+    out = {}
+    for k, v in tree.items():
+        if k in STACKS and isinstance(v, dict):
+            flat = traverse_util.flatten_dict(v)
+            large = {p: x for p, x in flat.items() if int(np.prod(x.shape[1:])) >= min_size}
+            small = {p: x for p, x in flat.items() if p not in large}
+            n = int(next(iter(flat.values())).shape[0]) if flat else 0
+            for i in range(n) if large else ():
+                out[f"{STACKS[k]}{i}"] = traverse_util.unflatten_dict({p: x[i] for p, x in large.items()})
+            if small:
+                out[k] = traverse_util.unflatten_dict(small)
+        else:
+            out[k] = split_stacks(v, min_size)
+    return out
+
+
+def join_stacks(tree: Any) -> Any:
+    """Per-layer (or partly per-layer, :func:`split_stacks`) -> scanned layout: each dict's
+    ``layers_<i>`` (``block_<i>``) entries are stacked (:func:`stack_layers`) and merged with
+    the leaves still stacked under ``layers`` (``blocks``)."""
+    if not isinstance(tree, dict):
+        return tree
+    out = {}
+    for k, v in tree.items():
+        if any(_layer_index(k, p) is not None for p in STACKS.values()) or k in STACKS:
+            continue
+        out[k] = join_stacks(v)
+    for stack, prefix in STACKS.items():
+        per_layer = {k: v for k, v in tree.items() if _layer_index(k, prefix) is not None}
+        joined = traverse_util.flatten_dict(stack_layers(per_layer)[stack]) if per_layer else {}
+        kept = traverse_util.flatten_dict(tree[stack]) if isinstance(tree.get(stack), dict) else {}
+        if set(joined) & set(kept):
+            raise ValueError(f"{stack!r} and {prefix}<i> both hold {sorted(set(joined) & set(kept))[:3]}")
+        if joined or kept:
+            out[stack] = traverse_util.unflatten_dict({**kept, **joined})
     return out

@@ -135,17 +135,28 @@ def scale_by_adam_stored_mu(mu_dtype, b1: float = 0.9, b2: float = 0.999,
     return optax.GradientTransformation(init_fn, update_fn)
 
 
+def decay_mask(params) -> Any:
+    """True for the leaves AdamW's weight decay applies to: the matrices (kernels, embeddings),
+    that is rank >= 2 once a scanned stack's leading layer axis is left out
+    (:data:`mw_jax.sharding.STACKED_NAME`), so a stacked tower's LayerNorm scales and biases are
+    not decayed, as its unrolled layers' are not, in either state layout."""
+    def decays(path, x):
+        stacked = shd.STACKED_NAME.search(jax.tree_util.keystr(path, simple=True, separator="/"))
+        return x.ndim - (1 if stacked else 0) >= 2
+
+    return jax.tree_util.tree_map_with_path(decays, params)
+
+
 def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay), schedule).
 
-    ``train.mu_dtype`` "float32" is ``optax.adamw`` (the first moment in the parameters'
+    Weight decay applies to :func:`decay_mask`'s leaves. ``train.mu_dtype`` "float32" is ``optax.adamw`` (the first moment in the parameters'
     float32). "bfloat16" stores the first moment in bfloat16 and is optax.adamw's chain with
     :func:`scale_by_adam_stored_mu` in place of ``scale_by_adam``: the same state tree, the
     update computed from the stored moment. The second moment stays float32.
     """
     schedule = make_schedule(train_cfg)
     check_train_options(train_cfg)
-    decay_mask = lambda params: jax.tree_util.tree_map(lambda x: x.ndim >= 2, params)  # noqa: E731
     parts = []
     if train_cfg.grad_clip and train_cfg.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
@@ -230,8 +241,18 @@ class TrainStep:
     """What :func:`make_train_step` builds. All functions are jitted and sharded.
 
     init(rng) -> TrainState                    random init, created sharded on device
-    init_from_params(params, rng) -> TrainState  e.g. pretrained weights (numpy or arrays)
+    init_from_params(params, rng) -> TrainState  e.g. pretrained weights (numpy or arrays), in
+                                               the policy's layout (``policy.init``'s tree)
     step(state, batch) -> (state, metrics)     donates ``state``; ``batch`` from :meth:`shard`
+    to_saved(state) -> TrainState              the state in the saved layout (what
+                                               checkpoints hold: the policy's stacks)
+    from_saved(state) -> TrainState            a saved-layout state (a restored checkpoint)
+                                               in the step's layout
+
+    ``state_shapes`` / ``state_shardings`` describe the state the step takes and returns
+    (``train.state_layout``); ``saved_shapes`` / ``saved_shardings`` the saved layout. With
+    ``train.state_layout="stacked"`` the two are the same and ``to_saved`` / ``from_saved``
+    return their argument.
     """
 
     mesh: Mesh
@@ -243,21 +264,56 @@ class TrainStep:
     batch_sharding: jax.sharding.NamedSharding
     optimizer: optax.GradientTransformation
     schedule: optax.Schedule
+    saved_shapes: TrainState
+    saved_shardings: TrainState
+    to_saved: Callable[[TrainState], TrainState]
+    from_saved: Callable[[TrainState], TrainState]
 
     def shard(self, batch: dict) -> dict:
         """Host-local numpy batch -> global arrays split over the batch axes."""
         return shd.shard_batch(batch, self.mesh)
 
     def abstract_state(self) -> TrainState:
-        """ShapeDtypeStructs with target shardings (what checkpoint restore needs)."""
-        return jax.tree_util.tree_map(
-            lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
-            self.state_shapes, self.state_shardings,
-        )
+        """ShapeDtypeStructs of the step's state with its shardings (what lowering the step
+        on abstract inputs needs)."""
+        return _abstract(self.state_shapes, self.state_shardings)
+
+    def abstract_saved_state(self) -> TrainState:
+        """ShapeDtypeStructs of the saved layout with target shardings (what checkpoint restore
+        needs; :attr:`from_saved` turns the restored state into the step's)."""
+        return _abstract(self.saved_shapes, self.saved_shardings)
 
     @property
     def param_shardings(self):
         return self.state_shardings.params
+
+
+def _abstract(shapes, shardings):
+    return jax.tree_util.tree_map(lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh),
+                                  shapes, shardings)
+
+
+def relayout_state(state: TrainState, fn: Callable[[Any], Any]) -> TrainState:
+    """``fn`` (:func:`mw_jax.scan.split_stacks` or ``join_stacks``) applied to every tree of
+    parameters in ``state``: the params and each optimizer-state tree shaped like them (Adam's
+    moments); scalars (the step, Adam's count) and the rng stay as they are."""
+    return jax.tree_util.tree_map(lambda x: fn(x) if isinstance(x, dict) else x, state,
+                                  is_leaf=lambda x: isinstance(x, dict))
+
+
+class _StackedForward:
+    """The policy's loss on per-layer parameters (``train.state_layout="per_layer"``): it stacks
+    them (:func:`mw_jax.scan.join_stacks`) for the towers' scans. The stack's slices are its
+    operands, so XLA reads each layer's array where it used the stack's slice, and each
+    layer's gradient stays its own array (no concatenate)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def compute_loss(self, params, batch, rng):
+        from mw_jax.scan import join_stacks
+
+        return self.policy.compute_loss(join_stacks(params), batch, rng)
 
 
 def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = None,
@@ -271,19 +327,42 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     The step's metrics are the policy's (``loss``, ``act_loss``, ``motion_loss``) plus
     ``grad_norm`` (before clipping), ``param_norm`` and ``lr`` (of the step's update).
     ``grads_barrier``: put the gradients behind an optimisation barrier before the update; None
-    (the default) does where :func:`stacks_unrolled_grads` says so. False is for benchmarks'
-    A/B (bench/train_step.py's ``TRAIN_STEP_GRADS_BARRIER=off``); the values are the same.
+    (the default) does where :func:`stacks_unrolled_grads` says so and the state is stacked.
+    False is for benchmarks' A/B (bench/train_step.py's ``TRAIN_STEP_GRADS_BARRIER=off``); the
+    values are the same.
+
+    ``cfg.train.state_layout="per_layer"`` holds the scanned towers' parameters and moments as
+    one array per layer between steps, for the leaves of at least ``train.per_layer_min_size``
+    elements a layer (:func:`mw_jax.scan.split_stacks`; the smaller ones, norms and biases,
+    stay stacked: their concatenates are small, and one AdamW fusion per layer for each would
+    add launches). The step's loss stacks them (:class:`_StackedForward`), AdamW updates each
+    layer's arrays, and with the scans unrolled no large gradient stack is ever concatenated,
+    so no barrier is needed. The values are the stacked step's (tests/test_scan.py);
+    checkpoints keep the stacked layout (:attr:`TrainStep.to_saved`, :attr:`TrainStep.from_saved`).
     """
+    from mw_jax.scan import join_stacks, split_stacks
+
     rules = shd.DEFAULT_RULES if rules is None else rules
     shd.check_batch_size(cfg.train.batch_size, mesh)
+    check_train_options(cfg.train)
+    per_layer = cfg.train.state_layout == "per_layer"
     tx, schedule = make_optimizer(cfg.train)
-    grad_fn = make_grad_fn(policy, cfg)
-    materialise_grads = stacks_unrolled_grads(cfg.model) if grads_barrier is None else grads_barrier
+    grad_fn = make_grad_fn(_StackedForward(policy) if per_layer else policy, cfg)
+    materialise_grads = (stacks_unrolled_grads(cfg.model) and not per_layer) if grads_barrier is None \
+        else grads_barrier
 
-    def state_from_params(params, rng):
+    def saved_from_params(params, rng):  # the policy's (stacked) layout
         params = _as_float32(params)
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
                           rng=rng)
+
+    min_size = int(cfg.train.per_layer_min_size)
+
+    def device_layout(state):
+        return relayout_state(state, lambda t: split_stacks(t, min_size)) if per_layer else state
+
+    def state_from_params(params, rng):
+        return device_layout(saved_from_params(params, rng))
 
     def init_fn(rng):
         params_rng, state_rng = jax.random.split(rng)
@@ -293,6 +372,11 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     state_shapes = jax.eval_shape(init_fn, rng_shape)
     state_shardings = shd.tree_shardings(state_shapes, mesh, rules)
     param_shardings = state_shardings.params
+    if per_layer:
+        saved_shapes = jax.eval_shape(lambda r: saved_from_params(policy.init(r), r), rng_shape)
+        saved_shardings = shd.tree_shardings(saved_shapes, mesh, rules)
+    else:
+        saved_shapes, saved_shardings = state_shapes, state_shardings
     repl = shd.replicated(mesh)
     batch_sharding = shd.batch_sharding(mesh)
 
@@ -315,13 +399,26 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
 
     opts = {"compiler_options": compiler_options} if compiler_options else {}
     init = jax.jit(init_fn, in_shardings=repl, out_shardings=state_shardings, **opts)
-    init_from_params = jax.jit(state_from_params, in_shardings=(param_shardings, repl),
+    init_from_params = jax.jit(state_from_params, in_shardings=(saved_shardings.params, repl),
                                out_shardings=state_shardings, **opts)
     step = jax.jit(step_fn, in_shardings=(state_shardings, batch_sharding),
                    out_shardings=(state_shardings, repl), donate_argnums=(0,), **opts)
+    if per_layer:
+        to_saved = jax.jit(lambda s: relayout_state(s, join_stacks), in_shardings=(state_shardings,),
+                           out_shardings=saved_shardings, **opts)
+        from_saved = jax.jit(device_layout, in_shardings=(saved_shardings,), out_shardings=state_shardings,
+                             **opts)
+    else:
+        to_saved = from_saved = _same_state
     return TrainStep(mesh=mesh, init=init, init_from_params=init_from_params, step=step,
                      state_shapes=state_shapes, state_shardings=state_shardings,
-                     batch_sharding=batch_sharding, optimizer=tx, schedule=schedule)
+                     batch_sharding=batch_sharding, optimizer=tx, schedule=schedule,
+                     saved_shapes=saved_shapes, saved_shardings=saved_shardings,
+                     to_saved=to_saved, from_saved=from_saved)
+
+
+def _same_state(state: TrainState) -> TrainState:
+    return state
 
 
 # ----------------------------------------------------------------------------- data
@@ -520,7 +617,7 @@ def train_loop(
     def save(i: int, state: TrainState):
         if not bool(_params_finite(state.params)):
             raise NonFiniteError(i, {"params": float("nan")})
-        checkpointer.save(i + 1, state, data_position=data_start + i + 1 - start, assets=assets)
+        checkpointer.save(i + 1, ts.to_saved(state), data_position=data_start + i + 1 - start, assets=assets)
 
     multi = _multi_process()
     if stop_sync_every < 1:

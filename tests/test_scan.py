@@ -44,6 +44,29 @@ def test_stack_and_unstack_layers():
         scan.stack_layers({"layers_0": {"w": np.ones(1)}, "layers_2": {"w": np.ones(1)}})
 
 
+def test_split_stacks_moves_the_large_leaves_to_layers_and_join_stacks_inverts_it():
+    tree = {"vit": {"layers": {"mlp": {"kernel": np.arange(60.0).reshape(3, 4, 5), "bias": np.ones((3, 5))},
+                               "norm": np.ones((3, 4))}, "emb": np.ones(4)},
+            "dit": {"blocks": {"k": np.ones((2, 100))}, "block_adaln": {"x": np.ones((2, 2))}}}
+    mixed = scan.split_stacks(tree, min_size=20)
+    assert set(mixed["vit"]) == {"emb", "layers", "layers_0", "layers_1", "layers_2"}
+    kept = {"mlp": {"bias": tree["vit"]["layers"]["mlp"]["bias"]}, "norm": tree["vit"]["layers"]["norm"]}
+    assert jax.tree_util.tree_structure(mixed["vit"]["layers"]) == jax.tree_util.tree_structure(kept)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, mixed["vit"]["layers"], kept)
+    np.testing.assert_array_equal(mixed["vit"]["layers_2"]["mlp"]["kernel"], tree["vit"]["layers"]["mlp"]["kernel"][2])
+    assert set(mixed["dit"]) == {"block_0", "block_1", "block_adaln"}  # the adaLN is no block
+    assert set(scan.split_stacks(tree, min_size=1000)["dit"]) == {"blocks", "block_adaln"}
+    split_all = scan.split_stacks(tree)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, split_all, scan.unstack_layers(tree))
+    for layout in (mixed, split_all, tree):
+        back = scan.join_stacks(layout)
+        assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(tree)
+        jax.tree_util.tree_map(np.testing.assert_array_equal, back, tree)
+    clash = {"layers": {"w": np.ones((2, 3))}, "layers_0": {"w": np.ones(3)}, "layers_1": {"w": np.ones(3)}}
+    with pytest.raises(ValueError, match="both hold"):
+        scan.join_stacks(clash)
+
+
 def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
     pu, ps = _pair()
     su = jax.eval_shape(pu.init, jax.random.PRNGKey(0))
@@ -206,3 +229,85 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     assert max(jax.tree_util.tree_leaves(moved)) > 1e-7  # the step moved the parameters
     diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), params_s, params_r)
     assert max(jax.tree_util.tree_leaves(diff)) <= 1e-5
+
+
+def _stacks_concatenated(hlo_text: str, stacked_params) -> list[str]:
+    """The result types of the concatenates in an HLO module's text that build an array of a
+    stacked parameter's float32 shape (a stack's gradient assembled from its layers')."""
+    import re
+
+    shapes = {"f32[" + ",".join(map(str, x.shape)) + "]"
+              for path, x in jax.tree_util.tree_leaves_with_path(stacked_params)
+              if shd.STACKED_NAME.search(jax.tree_util.keystr(path, simple=True, separator="/"))}
+    found = re.findall(r"= (f32\[[\d,]*\])\{[^}]*\} concatenate\(", hlo_text)
+    return [t for t in found if t in shapes]
+
+
+@pytest.mark.slow
+def test_per_layer_state_trains_the_stacked_step_and_saves_the_stacked_layout(tmp_path):
+    """train.state_layout=per_layer: the scanned towers' parameters and Adam moments held one
+    array per layer between steps. Two steps (weight decay on) reach the stacked state's
+    parameters, moments and metrics (fp32, <= 1e-6); the state has no stacked leaf; with the
+    scans unrolled the compiled step concatenates no layer stack, where the stacked step's
+    gradients do (one operand a layer), and needs no barrier; and a checkpoint written through
+    ``to_saved`` holds the policy's stacked layout, which restores into the step's."""
+    from mw_jax import checkpoint
+    from mw_jax.export import check_params_match, param_shapes
+
+    # lr 1e-5 as in _pair; weight decay 1.0 moves each decayed leaf by ~2e-5 of itself in the
+    # two steps, which the 1e-6 tolerance sees, should the two layouts decay different leaves
+    base = ["train.learning_rate=1e-5", "train.weight_decay=1.0", "model.scan_layers=true",
+            "model.scan_unroll=64", "model.dit.scan_unroll=64"]
+    cfg_s = load_config("tiny", base)
+    # every leaf one array a layer (the tiny config's leaves are all under the default 65536)
+    cfg_p = load_config("tiny", [*base, "train.state_layout=per_layer", "train.per_layer_min_size=0"])
+    # the large leaves per layer, the small ones (norms, biases) stacked
+    cfg_m = load_config("tiny", [*base, "train.state_layout=per_layer", "train.per_layer_min_size=1024"])
+    pol = MotionWeavePolicy(cfg_s)
+    params = scan.stack_layers(random_params(MotionWeavePolicy(load_config("tiny", base[:2]))))
+    mesh = shd.make_mesh(1, 1, jax.devices()[:1])
+    rng = jax.random.PRNGKey(3)
+    batches = [pol.fake_batch(cfg_s.train.batch_size, seed=s) for s in (0, 1)]
+    out = {}
+    for name, cfg in (("stacked", cfg_s), ("per_layer", cfg_p), ("mixed", cfg_m)):
+        ts = training.make_train_step(MotionWeavePolicy(cfg), cfg, mesh, RULES, FAST_CPU_COMPILE)
+        state = ts.init_from_params(params, rng)
+        lowered = ts.step.lower(state, ts.shard(batches[0]))
+        barriers = lowered.as_text().count("stablehlo.optimization_barrier")
+        hlo = lowered.compile().as_text()
+        metrics = []
+        for b in batches:
+            state, m = ts.step(state, ts.shard(b))
+            metrics.append({k: float(v) for k, v in m.items()})
+        out[name] = ts, state, metrics, hlo, barriers
+    ts_s, state_s, met_s, hlo_s, barriers_s = out["stacked"]
+    ts_p, state_p, met_p, hlo_p, barriers_p = out["per_layer"]
+    names = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(state_p)]
+    assert not [n for n in names if "'layers'" in n or "'blocks'" in n]
+    assert any("'layers_0'" in n for n in names) and any("'block_0'" in n for n in names)
+    assert _stacks_concatenated(hlo_s, state_s.params)  # the stacks' gradients, concatenated
+    assert not _stacks_concatenated(hlo_p, state_s.params)
+    assert barriers_p == barriers_s - 1  # the stacked step's gradients' barrier (remat has its own)
+    ts_m, state_m, met_m, _, _ = out["mixed"]
+    mixed = [jax.tree_util.keystr(k) for k, _ in jax.tree_util.tree_leaves_with_path(state_m.params)]
+    assert any("'layers']['mlp']" in n for n in mixed) and any("'layers_0']['mlp']" in n for n in mixed)
+    for met, ts, state in ((met_p, ts_p, state_p), (met_m, ts_m, state_m)):
+        for a, b in zip(met_s, met):
+            for k in ("loss", "act_loss", "motion_loss", "grad_norm", "param_norm"):
+                assert abs(a[k] - b[k]) <= 1e-6 * max(1.0, abs(a[k])), k
+        saved = ts.to_saved(state)
+        assert jax.tree_util.tree_structure(saved) == jax.tree_util.tree_structure(state_s)
+        diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(np.asarray(a, np.float32)
+                                                                        - np.asarray(b, np.float32)))),
+                                      _host(saved), _host(state_s))
+        assert max(jax.tree_util.tree_leaves(diff)) <= 1e-6  # params, both moments, step, rng
+    saved = ts_p.to_saved(state_p)
+    ckpt = checkpoint.Checkpointer(tmp_path, save_every=1, keep=1, async_save=False)
+    ckpt.save(2, saved, data_position=2)
+    ckpt.wait()
+    check_params_match(cfg_p, param_shapes(checkpoint.load_param_metadata(tmp_path)), "the checkpoint")
+    restored, pos = ckpt.restore(ts_p.abstract_saved_state())
+    ckpt.close()
+    back = ts_p.from_saved(restored)
+    assert pos == 2 and jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(state_p)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, _host(back), _host(state_p))

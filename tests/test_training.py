@@ -54,12 +54,19 @@ def test_optimizer_clips_global_norm_and_decays_matrices_only():
     cfg = apply_overrides(load_config("tiny"), {"train.grad_clip": 1.0, "train.weight_decay": 0.5,
                                                 "train.learning_rate": 0.1})
     tx, _ = training.make_optimizer(cfg.train)
-    params = {"w": jnp.ones((2, 2)), "b": jnp.ones((2,))}
+    params = {"w": jnp.ones((2, 2)), "b": jnp.ones((2,)),
+              # a scanned tower's stack (mw_jax.scan): its leading axis is the layer's, so its
+              # per-layer biases are not decayed and its per-layer matrices are
+              "tower": {"layers": {"kernel": jnp.ones((3, 2, 2)), "bias": jnp.ones((3, 2))}}}
     state = tx.init(params)
     zero = jax.tree_util.tree_map(jnp.zeros_like, params)
     updates, _ = tx.update(zero, state, params)  # zero gradient: only weight decay moves params
     np.testing.assert_allclose(updates["w"], -0.1 * 0.5 * np.ones((2, 2)), rtol=1e-6)
     np.testing.assert_allclose(updates["b"], 0.0)
+    np.testing.assert_allclose(updates["tower"]["layers"]["kernel"], -0.1 * 0.5, rtol=1e-6)
+    np.testing.assert_allclose(updates["tower"]["layers"]["bias"], 0.0)
+    params = {"w": jnp.ones((2, 2)), "b": jnp.ones((2,))}
+    state = tx.init(params)
     big = {"w": jnp.full((2, 2), 100.0), "b": jnp.full((2,), 100.0)}
     assert float(training.global_norm(big)) == pytest.approx(100 * np.sqrt(6), rel=1e-6)
     clipped, new_state = tx.update(big, state, params)  # clip first: Adam sees g * clip / ||g||
