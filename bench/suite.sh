@@ -288,7 +288,8 @@ for name in ("train_step", "train_step_cudnn", "quick_step"):
             add("train step", "jax", label, r["batch"], r.get("dtype", "") + " compute, fp32 params",
                 1e3 * r["step_s"], None, sps, tflop * sps / 1e12,
                 (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
-                f"{st(name)}; its MFU {100 * r['mfu']:.1f}% of its matmul {r['matmul_flops_per_s'] / 1e12:.0f} TFLOP/s"
+                f"{st(name)}; " + (f"its MFU {100 * r['mfu']:.1f}% of its matmul {r['matmul_flops_per_s'] / 1e12:.0f} TFLOP/s"
+                                   if "mfu" in r else f"its own matmul not measured ({r.get('cut', 'cut')})")
                 + (f", HFU(XLA) {100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "") + f"; loss {r['loss']:.3f}")
             found = True
             pr = r.get("profile") or {}

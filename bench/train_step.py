@@ -270,16 +270,17 @@ def run_child(args) -> dict:
     result["step_s_min"] = min(times)
     result["peak_bytes"] = _peak_bytes(device)
     phase(f"median step {result['step_s'] * 1e3:.1f} ms")
-    if args.profile_steps > 0:
-        result["profile"], state = profile_steps(args, compiled, state, batch)
-    phase("measuring the matmul ceiling")
-
-    fl = model_flops_per_sample(cfg, ts.state_shapes.params, decoder_tokens)
+    fl = model_flops_per_sample(cfg, ts.saved_shapes.params, decoder_tokens)
     result["model_flops"] = 3.0 * args.batch * sum(fl.values())
     result["flops_by_component"] = {k: 3.0 * args.batch * v for k, v in fl.items()}
     result["samples_per_s"] = args.batch / result["step_s"]
     result["decoder_tokens"] = decoder_tokens
     result["tokens_per_s"] = args.batch * decoder_tokens / result["step_s"]
+    # the timing so far, should the profile or the matmul ceiling run past the parent's timeout
+    print(RESULT_TAG + json.dumps({**result, "partial": True}), flush=True)
+    if args.profile_steps > 0:
+        result["profile"], state = profile_steps(args, compiled, state, batch)
+    phase("measuring the matmul ceiling")
 
     del state, metrics, compiled, batch
     n = args.matmul or (8192 if device.platform == "gpu" else 1024)
@@ -347,8 +348,10 @@ def print_table(results: list[dict], args) -> None:
     print("versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + f", python {sys.version.split()[0]}")
     if ok:
         r0 = ok[0]
-        print(f"matmul bf16 {r0['matmul_n']}^3: {r0['matmul_flops_per_s'] / 1e12:.1f} TFLOP/s (measured); "
-              f"model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP (decoder tokens/sample {r0['decoder_tokens']})")
+        matmul = (f"matmul bf16 {r0['matmul_n']}^3: {r0['matmul_flops_per_s'] / 1e12:.1f} TFLOP/s (measured)"
+                  if "matmul_flops_per_s" in r0 else "matmul not measured (cut)")
+        print(f"{matmul}; model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP "
+              f"(decoder tokens/sample {r0['decoder_tokens']})")
     # MFU here divides by the matmul measured in this process; peer_torch.py's by the vendor peak
     cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
     rows = []
@@ -359,7 +362,7 @@ def print_table(results: list[dict], args) -> None:
             errors.append(f"remat={r['remat']} error: {r['error']}")
             continue
         rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", f"{r['samples_per_s']:.2f}",
-                     f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%",
+                     f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%" if "mfu" in r else "-",
                      f"{100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "-",
                      _fmt_bytes(r["peak_bytes"]), f"{r.get('init_s', float('nan')):.1f}", f"{r['compile_s']:.1f}"])
     widths = [max(len(str(x)) for x in col) for col in zip(cols, *rows)]
@@ -368,6 +371,9 @@ def print_table(results: list[dict], args) -> None:
         print("  ".join(str(x).ljust(w) for x, w in zip(row, widths)))
     for e in errors:
         print(e)
+    for r in results:
+        if "cut" in r:
+            print(f"remat={r['remat']} cut after its timing: {r['cut']}")
 
 
 class ChildRun:
@@ -427,11 +433,17 @@ def main(argv=None) -> int:
                *args.overrides]
         print(f"== remat={remat}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
         proc = run_streaming(cmd, args.timeout, env={**os.environ, "PYTHONPATH": str(REPO_ROOT)})
+        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_TAG)]
         if proc.returncode is None:
             last = proc.last_phase or "before its first progress line"
-            results.append({"remat": remat, "error": f"timeout after {args.timeout} s, at: {last}"})
+            cut = f"timeout after {args.timeout} s, at: {last}"
+            if lines:  # timed before the cut: the step's figures without what came after
+                r = {**json.loads(lines[-1][len(RESULT_TAG):]), "cut": cut}
+                print(RESULT_TAG + json.dumps(r), flush=True)
+                results.append(r)
+            else:
+                results.append({"remat": remat, "error": cut})
             continue
-        lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT_TAG)]
         if proc.returncode != 0 or not lines:
             err = proc.stderr.strip().splitlines()
             msg = next((ln for ln in reversed(err) if "RESOURCE_EXHAUSTED" in ln or "Error" in ln),

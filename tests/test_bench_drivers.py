@@ -20,6 +20,8 @@ def _stub(tmp_path):
                     f'echo "$*	XLA_FLAGS=${{XLA_FLAGS:-}}" >> "{log}"\n'
                     f'echo "TRAIN_STEP_ADAM=${{TRAIN_STEP_ADAM:-}}" >> "{tmp_path / "env.log"}"\n'
                     f'echo "TRAIN_STEP_GRADS_BARRIER=${{TRAIN_STEP_GRADS_BARRIER:-}}" >> "{tmp_path / "barrier.log"}"\n'
+                    # a train_step.py result for the summary, where a test gives one
+                    f'if [ "$1" = bench/train_step.py ] && [ -n "${{STUB_TRAIN_RESULT:-}}" ]; then cat "$STUB_TRAIN_RESULT"; fi\n'
                     'echo "stub ran $1"\n')  # into the part's log
     stub.chmod(0o755)
     return stub, log
@@ -209,3 +211,47 @@ def test_short_keeps_the_best_parts_traces_only_when_asked(tmp_path):
         args = line.split("\t")[0].split()
         name = args[args.index("--profile-dir") + 1].rsplit("/", 1)[1]
         assert name in {"train_step_best", "latency_best"}
+
+
+PARTIAL_STEP = {"remat": "dots_attn", "config": "full", "batch": 16, "device": "FAKE GPU", "platform": "gpu",
+                "num_devices": 1, "dtype": "bfloat16", "mesh": {"data": 1, "fsdp": 1}, "params": 2e9,
+                "init_s": 21.8, "compile_s": 109.2, "loss": 1.237, "step_s": 0.1898, "step_s_min": 0.1863,
+                "peak_bytes": 48.5e9, "model_flops": 7.35e13, "samples_per_s": 84.29, "decoder_tokens": 300,
+                "tokens_per_s": 25288.0, "xla_flops": None, "partial": True}
+
+
+def test_train_step_keeps_a_timing_its_child_printed_before_the_timeout(monkeypatch, capsys):
+    """Run 36's suite call 2: the unrolled step's child timed its steps (189.9 ms) and was cut
+    while measuring the matmul ceiling; the parent reported only the timeout. Now it keeps the
+    partial result, with the cut named and no MFU of its own."""
+    import json
+
+    from bench import train_step
+
+    def cut_child(cmd, timeout, env):
+        run = train_step.ChildRun()
+        run.stdout = train_step.RESULT_TAG + json.dumps(PARTIAL_STEP) + "\n"
+        run.last_phase = "146.9s measuring the matmul ceiling"
+        return run  # returncode None: killed at the timeout
+
+    monkeypatch.setattr(train_step, "run_streaming", cut_child)
+    monkeypatch.setattr(train_step, "versions", lambda: {})
+    assert train_step.main(["--remat", "dots_attn", "--timeout", "150"]) == 0
+    out = capsys.readouterr().out
+    kept = [json.loads(ln[len(train_step.RESULT_TAG):]) for ln in out.splitlines() if ln.startswith(train_step.RESULT_TAG)]
+    assert len(kept) == 1 and kept[0]["step_s"] == PARTIAL_STEP["step_s"]
+    assert kept[0]["cut"] == "timeout after 150 s, at: 146.9s measuring the matmul ceiling"
+    row = next(ln for ln in out.splitlines() if ln.startswith("dots_attn"))
+    assert row.split()[1:3] == ["189.8", "84.29"] and row.split()[4] == "-"  # step ms, samples/s; no MFU
+    assert "matmul not measured (cut)" in out and "cut after its timing" in out
+
+
+def test_suite_summary_reports_a_cut_train_step_without_its_own_mfu(tmp_path):
+    import json
+
+    result = tmp_path / "result.txt"
+    result.write_text("BENCH_RESULT " + json.dumps({**PARTIAL_STEP, "cut": "timeout after 190 s, at: x"}) + "\n")
+    out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+                  SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
+    row = next(ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln)
+    assert "| 189.80 |" in row and "its own matmul not measured (timeout after 190 s, at: x)" in row
