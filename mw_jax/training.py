@@ -150,8 +150,9 @@ def decay_mask(params) -> Any:
 def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay), schedule).
 
-    Weight decay applies to :func:`decay_mask`'s leaves. ``train.mu_dtype`` "float32" is ``optax.adamw`` (the first moment in the parameters'
-    float32). "bfloat16" stores the first moment in bfloat16 and is optax.adamw's chain with
+    Weight decay applies to :func:`decay_mask`'s leaves. ``train.mu_dtype`` "float32" is
+    ``optax.adamw`` (the first moment in the parameters' float32). "bfloat16" stores the first
+    moment in bfloat16 and is optax.adamw's chain with
     :func:`scale_by_adam_stored_mu` in place of ``scale_by_adam``: the same state tree, the
     update computed from the stored moment. The second moment stays float32.
     """
@@ -617,7 +618,8 @@ def train_loop(
     def save(i: int, state: TrainState):
         if not bool(_params_finite(state.params)):
             raise NonFiniteError(i, {"params": float("nan")})
-        checkpointer.save(i + 1, ts.to_saved(state), data_position=data_start + i + 1 - start, assets=assets)
+        checkpointer.save(i + 1, ts.to_saved(state), data_position=data_start + i + 1 - start,
+                          assets=assets)  # in the policy's layout, whatever train.state_layout
 
     multi = _multi_process()
     if stop_sync_every < 1:
