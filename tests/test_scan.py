@@ -82,15 +82,18 @@ def test_scanned_init_has_the_stacked_layout_of_the_unrolled_params():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("remat", ["full"])  # the full config's policy (none: the same code path without nn.remat)
-@pytest.mark.parametrize("scan_unroll", [1, 64])  # 64: no loop left, the gradients behind a barrier
-def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat, scan_unroll):
+# 64: no loop left, the gradients behind a barrier, or (per_layer) the state one array a layer
+@pytest.mark.parametrize("scan_unroll,layout", [(1, "stacked"), (64, "stacked"), (64, "per_layer")])
+def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat, scan_unroll, layout):
     """One AdamW step of the scanned model on a 2x4 mesh == the unrolled model's on 1 device
     (fp32, <= 1e-5), from the same random parameters (a real init zeroes the DiT's and HRC's
     gradients, tests/random_params.py); the layer axis of every stacked leaf is whole. With
     the scans unrolled too (scan_unroll=64), the sharded step's gradients pass the optimisation
-    barrier of training.stacks_unrolled_grads."""
+    barrier of training.stacks_unrolled_grads; with train.state_layout=per_layer every leaf is
+    one array a layer on the mesh, placed by the rules the unrolled layers' names get."""
     pu, ps = _pair(f"model.remat={remat}", scanned=[f"model.scan_unroll={scan_unroll}",
-                                                      f"model.dit.scan_unroll={scan_unroll}"])
+                                                      f"model.dit.scan_unroll={scan_unroll}",
+                                                      f"train.state_layout={layout}", "train.per_layer_min_size=0"])
     batch = pu.fake_batch(pu.cfg.train.batch_size, seed=0)
     ts_u = training.make_train_step(pu, pu.cfg, shd.make_mesh(1, 1, jax.devices()[:1]), RULES, FAST_CPU_COMPILE)
     mesh = shd.make_mesh(2, 4)
@@ -99,17 +102,23 @@ def test_scanned_sharded_step_equals_the_unrolled_single_device_step(remat, scan
     rng = jax.random.PRNGKey(1)
     state_u, met_u = ts_u.step(ts_u.init_from_params(params_u, rng), ts_u.shard(batch))
     state_s, met_s = ts_s.step(ts_s.init_from_params(scan.stack_layers(params_u), rng), ts_s.shard(batch))
+    saved_s = ts_s.to_saved(state_s)  # the policy's stacked layout (state_s itself when stacked)
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):  # grad_norm ~30 here: relative
         assert abs(float(met_u[k]) - float(met_s[k])) <= 1e-5 * max(1.0, abs(float(met_u[k]))), k
     # the gradients themselves, leaf by leaf
-    assert_same_gradients(scan.stack_layers(_host(first_moment(state_u))), _host(first_moment(state_s)))
+    assert_same_gradients(scan.stack_layers(_host(first_moment(state_u))), _host(first_moment(saved_s)))
     want = scan.stack_layers(_host(state_u.params))
-    got = _host(state_s.params)
+    got = _host(saved_s.params)
     diff = jax.tree_util.tree_map(lambda a, b: float(np.max(np.abs(a - b))), want, got)
     assert max(jax.tree_util.tree_leaves(diff)) <= 1e-5
 
-    stacked = [(shd.path_name(p), x) for p, x in jax.tree_util.tree_flatten_with_path(state_s.params)[0]
-               if shd.STACKED_NAME.search(shd.path_name(p))]
+    named = [(shd.path_name(p), x) for p, x in jax.tree_util.tree_flatten_with_path(state_s.params)[0]]
+    if layout == "per_layer":
+        per_layer = [x for n, x in named if "/layers_0/" in n or "/block_0/" in n]
+        assert not [n for n, _ in named if shd.STACKED_NAME.search(n)] and len(per_layer) > 10
+        assert sum(any(a is not None for a in x.sharding.spec) for x in per_layer) > 3  # FSDP
+        return
+    stacked = [(n, x) for n, x in named if shd.STACKED_NAME.search(n)]
     assert len(stacked) > 20
     assert all(x.sharding.spec == P() or x.sharding.spec[0] is None for _, x in stacked)
     assert sum(any(a is not None for a in x.sharding.spec) for _, x in stacked) > 10  # the rest is FSDP
@@ -274,10 +283,11 @@ def test_per_layer_state_trains_the_stacked_step_and_saves_the_stacked_layout(tm
         state = ts.init_from_params(params, rng)
         lowered = ts.step.lower(state, ts.shard(batches[0]))
         barriers = lowered.as_text().count("stablehlo.optimization_barrier")
-        hlo = lowered.compile().as_text()
+        compiled = lowered.compile()  # one compile: its text and the two steps
+        hlo = compiled.as_text()
         metrics = []
         for b in batches:
-            state, m = ts.step(state, ts.shard(b))
+            state, m = compiled(state, ts.shard(b))
             metrics.append({k: float(v) for k, v in m.items()})
         out[name] = ts, state, metrics, hlo, barriers
     ts_s, state_s, met_s, hlo_s, barriers_s = out["stacked"]
