@@ -48,8 +48,8 @@ STATE_LAYOUTS = ("stacked", "per_layer")  # train.state_layout
 
 def check_train_options(train) -> None:
     """ConfigError naming the key and value for an unknown train.mu_dtype, train.cast_params or
-    train.state_layout (validate() calls it; so do the optimizer, the grad function and the
-    train step, which take a TrainConfig)."""
+    train.state_layout (validate() calls it; so do the optimizer and the grad function, which
+    take a TrainConfig)."""
     if train.mu_dtype not in MU_DTYPES:
         raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train.mu_dtype!r}")
     if train.cast_params not in CAST_PARAMS:

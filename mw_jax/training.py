@@ -345,9 +345,8 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
 
     rules = shd.DEFAULT_RULES if rules is None else rules
     shd.check_batch_size(cfg.train.batch_size, mesh)
-    check_train_options(cfg.train)
+    tx, schedule = make_optimizer(cfg.train)  # checks train.state_layout too (check_train_options)
     per_layer = cfg.train.state_layout == "per_layer"
-    tx, schedule = make_optimizer(cfg.train)
     grad_fn = make_grad_fn(_StackedForward(policy) if per_layer else policy, cfg)
     materialise_grads = (stacks_unrolled_grads(cfg.model) and not per_layer) if grads_barrier is None \
         else grads_barrier
@@ -365,19 +364,22 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     def state_from_params(params, rng):
         return device_layout(saved_from_params(params, rng))
 
-    def init_fn(rng):
+    def saved_init(rng):
         params_rng, state_rng = jax.random.split(rng)
-        return state_from_params(policy.init(params_rng), state_rng)
+        return saved_from_params(policy.init(params_rng), state_rng)
+
+    def init_fn(rng):
+        return device_layout(saved_init(rng))
 
     rng_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
-    state_shapes = jax.eval_shape(init_fn, rng_shape)
-    state_shardings = shd.tree_shardings(state_shapes, mesh, rules)
-    param_shardings = state_shardings.params
+    saved_shapes = jax.eval_shape(saved_init, rng_shape)  # policy.init traced once
+    saved_shardings = shd.tree_shardings(saved_shapes, mesh, rules)
     if per_layer:
-        saved_shapes = jax.eval_shape(lambda r: saved_from_params(policy.init(r), r), rng_shape)
-        saved_shardings = shd.tree_shardings(saved_shapes, mesh, rules)
+        state_shapes = jax.eval_shape(device_layout, saved_shapes)
+        state_shardings = shd.tree_shardings(state_shapes, mesh, rules)
     else:
-        saved_shapes, saved_shardings = state_shapes, state_shardings
+        state_shapes, state_shardings = saved_shapes, saved_shardings
+    param_shardings = state_shardings.params
     repl = shd.replicated(mesh)
     batch_sharding = shd.batch_sharding(mesh)
 
