@@ -89,6 +89,10 @@
 #      gradients have no stack to concatenate and need no barrier (run 36's profile of
 #      best_unrolled: those concatenates ~8 ms a step). 2-step profile. Not in the default parts:
 #      SHORT_PARTS="best_unrolled best_unrolled_per_layer" is its A/B on one machine
+#   0g'''. best_unrolled_bf16_grads: part best_unrolled with train.cast_params=bf16_kernels_and_grads
+#      (the thirty-seventh session): the kernels cast once a step and their gradients kept bfloat16,
+#      so the barrier's gradient stacks and AdamW's reads of them are half the bytes. No profile.
+#      Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -221,6 +225,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_best_unrolled_per_layer 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn \
         --batch "$B" --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled_per_layer) \
         $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 train.state_layout=per_layer ;;
+    best_unrolled_bf16_grads)  # part best_unrolled with bfloat16 kernel gradients
+      part train_step_best_unrolled_bf16_grads 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn \
+        --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 \
+        train.cast_params=bf16_kernels_and_grads ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

@@ -180,6 +180,13 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
     traced): one cast of each stacked array per step instead of one per scan iteration and
     one more in the remat recompute. Loss and gradients are the same values
     (tests/test_step_options.py); the bfloat16 copies live through the whole forward and backward.
+
+    ``train.cast_params="bf16_kernels_and_grads"`` casts the same leaves and returns their
+    gradients in bfloat16: the gradient with respect to the bfloat16 copy, which the float32
+    gradient above is, converted (a leaf of the mask has one use, so its cotangent is one
+    bfloat16 product's, with no sum to lose precision in). The step converts them back to
+    float32 as the norm and AdamW read them, so a gradient stack, and each read of it, is half
+    the bytes.
     """
     check_train_options(cfg.train)
     mode = cfg.train.cast_params
@@ -193,6 +200,10 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
         if not any(jax.tree_util.tree_leaves(mask)):
             log.warning("train.cast_params=%s casts nothing (model.dtype=%s: no parameter is cast to "
                         "bfloat16 by the model)", mode, cfg.model.dtype)
+
+        if mode == "bf16_kernels_and_grads":  # differentiate with respect to the bfloat16 copies
+            cast = param_cast.cast_leaves(params, mask, jnp.bfloat16)
+            return jax.value_and_grad(lambda c: policy.compute_loss(c, batch, rng), has_aux=True)(cast)
 
         def loss_fn(p):
             return policy.compute_loss(param_cast.cast_leaves(p, mask, jnp.bfloat16), batch, rng)
@@ -390,6 +401,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             grads = jax.lax.with_sharding_constraint(grads, param_shardings)
             if materialise_grads:  # the stacks' gradients written once (stacks_unrolled_grads)
                 grads = jax.lax.optimization_barrier(grads)
+            grads = _as_float32(grads)  # bfloat16 ones (train.cast_params) converted where read
             updates, opt_state = tx.update(grads, state.opt_state, state.params)
             params = optax.apply_updates(state.params, updates)
             metrics = dict(metrics)
