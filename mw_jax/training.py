@@ -194,7 +194,10 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
     def grad_fn(params, batch, rng):
         if mode == "none":
             return jax.value_and_grad(lambda p: policy.compute_loss(p, batch, rng), has_aux=True)(params)
-        mask = param_cast.cast_on_use_mask(policy.compute_loss, params, batch, rng, dtype=jnp.bfloat16)
+        if hasattr(policy, "cast_on_use_mask"):  # train.state_layout=per_layer (_StackedForward)
+            mask = policy.cast_on_use_mask(params, batch, rng, dtype=jnp.bfloat16)
+        else:
+            mask = param_cast.cast_on_use_mask(policy.compute_loss, params, batch, rng, dtype=jnp.bfloat16)
         log.info("train.cast_params=%s: casting %s to bfloat16 once per step", mode,
                  param_cast.describe(params, mask))
         if not any(jax.tree_util.tree_leaves(mask)):
@@ -319,13 +322,29 @@ class _StackedForward:
     operands, so XLA reads each layer's array where it used the stack's slice, and each
     layer's gradient stays its own array (no concatenate)."""
 
-    def __init__(self, policy):
+    def __init__(self, policy, min_size: int):
         self.policy = policy
+        self.min_size = min_size
 
     def compute_loss(self, params, batch, rng):
         from mw_jax.scan import join_stacks
 
         return self.policy.compute_loss(join_stacks(params), batch, rng)
+
+    def cast_on_use_mask(self, params, batch, rng, dtype=jnp.bfloat16):
+        """:func:`mw_jax.param_cast.cast_on_use_mask` of the policy's loss on the stacked
+        layout, carried to the per-layer one: a layer's array is cast where its stack would be
+        (the per-layer arrays' only use is the join, which the mask's rule does not look
+        through; cast before it, the join stacks the same bfloat16 values)."""
+        from mw_jax.scan import join_stacks, split_stacks
+
+        stacked = jax.eval_shape(join_stacks, params)
+        mask = param_cast.cast_on_use_mask(self.policy.compute_loss, stacked, batch, rng, dtype=dtype)
+        # the mask as dtypes, so that split_stacks carries it with the shapes
+        flags = jax.tree_util.tree_map(lambda s, m: jax.ShapeDtypeStruct(s.shape, jnp.bool_ if m else s.dtype),
+                                       stacked, mask)
+        split = jax.eval_shape(lambda t: split_stacks(t, self.min_size), flags)
+        return jax.tree_util.tree_map(lambda s: s.dtype == jnp.bool_, split)
 
 
 def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = None,
@@ -358,7 +377,8 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     shd.check_batch_size(cfg.train.batch_size, mesh)
     tx, schedule = make_optimizer(cfg.train)  # checks train.state_layout too (check_train_options)
     per_layer = cfg.train.state_layout == "per_layer"
-    grad_fn = make_grad_fn(_StackedForward(policy) if per_layer else policy, cfg)
+    min_size = int(cfg.train.per_layer_min_size)
+    grad_fn = make_grad_fn(_StackedForward(policy, min_size) if per_layer else policy, cfg)
     materialise_grads = (stacks_unrolled_grads(cfg.model) and not per_layer) if grads_barrier is None \
         else grads_barrier
 
@@ -366,8 +386,6 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
         params = _as_float32(params)
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
                           rng=rng)
-
-    min_size = int(cfg.train.per_layer_min_size)
 
     def device_layout(state):
         return relayout_state(state, lambda t: split_stacks(t, min_size)) if per_layer else state
