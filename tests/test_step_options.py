@@ -57,7 +57,7 @@ def test_options_are_validated_by_name():
     assert (ok.model.remat, ok.train.mu_dtype, ok.train.cast_params) == ("dots_attn", "bfloat16", "bf16_kernels")
     for item, match in (("model.remat=dots_attention", r"model.remat .*'dots_attn'.*got 'dots_attention'"),
                         ("train.mu_dtype=float16", r"train.mu_dtype must be 'float32' or 'bfloat16', got 'float16'"),
-                        ("train.cast_params=all", r"train.cast_params must be 'none' or 'bf16_kernels', got 'all'")):
+                        ("train.cast_params=all", r"train.cast_params must be 'none', 'bf16_kernels' or 'bf16_kernels_and_grads', got 'all'")):
         with pytest.raises(ConfigError, match=match):
             load_config("tiny", [item])
 
@@ -241,3 +241,39 @@ def test_dots_attn_and_cast_params_keep_loss_and_gradients():
         assert b.dtype == np.float32 and b.shape == p.shape
         assert np.abs(a).max() > 0  # random params: every leaf gets a gradient
         np.testing.assert_array_equal(b, a)
+
+
+def test_bf16_kernel_gradients_train_like_the_float32_ones():
+    """train.cast_params=bf16_kernels_and_grads: the cast kernels' gradients are bfloat16 (in
+    the stacked layout and, through the stacked loss's mask, in the per-layer one), and two
+    steps reach bf16_kernels's state bit for bit (the float32 gradients there are those bfloat16
+    values converted; the step converts them before the norm and AdamW, whose second moment
+    would otherwise square them in bfloat16)."""
+    base = [*BF16_SCANNED, "model.use_aimg=false", "model.use_hrc=false", "model.scan_unroll=2",
+            "train.weight_decay=1.0"]
+    variants = {"cast": ["train.cast_params=bf16_kernels"],
+                "grads": ["train.cast_params=bf16_kernels_and_grads"],
+                "grads_per_layer": ["train.cast_params=bf16_kernels_and_grads", "train.state_layout=per_layer",
+                                    "train.per_layer_min_size=1024"]}
+    mesh = shd.make_mesh(1, 1, jax.devices()[:1])
+    rng = jax.random.PRNGKey(3)
+    params = batches = None
+    states, bf16_grads = {}, {}
+    for name, overrides in variants.items():
+        cfg = load_config("tiny", base + overrides)
+        policy = MotionWeavePolicy(cfg)
+        if params is None:
+            params = _random_params(policy)
+            batches = [policy.fake_batch(cfg.train.batch_size, seed=s) for s in (0, 1)]
+        ts = training.make_train_step(policy, cfg, mesh, compiler_options=EXACT_CPU_COMPILE)
+        state = ts.init_from_params(params, rng)
+        fwd = training._StackedForward(policy, 1024) if "per_layer" in name else policy
+        grads = jax.eval_shape(training.make_grad_fn(fwd, cfg), state.params, ts.shard(batches[0]), rng)[1]
+        bf16_grads[name] = sum(g.dtype == BF16 for g in jax.tree_util.tree_leaves(grads))
+        for b in batches:
+            state, _ = ts.step(state, ts.shard(b))
+        states[name] = jax.device_get(ts.to_saved(state))
+    assert bf16_grads["cast"] == 0 and bf16_grads["grads"] > 30
+    assert bf16_grads["grads_per_layer"] > bf16_grads["grads"]  # a layer's array each, for the large leaves
+    for name in ("grads", "grads_per_layer"):
+        jax.tree_util.tree_map(np.testing.assert_array_equal, states[name], states["cast"])
