@@ -243,6 +243,7 @@ def test_dots_attn_and_cast_params_keep_loss_and_gradients():
         np.testing.assert_array_equal(b, a)
 
 
+@pytest.mark.slow
 def test_bf16_kernel_gradients_train_like_the_float32_ones():
     """train.cast_params=bf16_kernels_and_grads: the cast kernels' gradients are bfloat16 (in
     the stacked layout and, through the stacked loss's mask, in the per-layer one), and two
