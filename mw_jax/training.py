@@ -6,7 +6,8 @@
   eps 1e-8; weight decay on arrays of rank >= 2 only; first moment in ``train.mu_dtype``),
   learning rate linear warm-up over ``train.warmup_steps`` then constant or cosine decay to 0
   at ``train.steps``.
-* :func:`make_grad_fn`: the loss and its float32 gradients, with ``train.cast_params``.
+* :func:`make_grad_fn`: the loss and its gradients (float32; the cast kernels' bfloat16 with
+  ``train.cast_params="bf16_kernels_and_grads"``).
 * :func:`make_train_step` builds ``jax.eval_shape(init)`` -> shardings (by
   :mod:`mw_jax.sharding` rules) -> ``jax.jit(init, out_shardings=...)`` and one
   ``jax.jit`` step with explicit in/out shardings that donates the state.
@@ -172,7 +173,9 @@ def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Sched
 
 def make_grad_fn(policy, cfg: Config) -> Callable:
     """``grad_fn(params, batch, rng) -> ((loss, metrics), grads)``: ``policy.compute_loss`` and
-    its gradients with respect to the float32 ``params`` (float32, shaped like them).
+    its gradients with respect to the float32 ``params`` (shaped like them; float32 except as
+    below). ``policy`` may be a :class:`_StackedForward` (the per-layer state), whose own
+    ``cast_on_use_mask`` then gives the leaves to cast.
 
     ``train.cast_params="bf16_kernels"`` casts to bfloat16, before the forward, the leaves
     that the model would cast to bfloat16 at their one use anyway
