@@ -93,7 +93,11 @@
 #      (the thirty-seventh session): the kernels cast once a step and their gradients kept bfloat16,
 #      so the barrier's gradient stacks and AdamW's reads of them are half the bytes. No profile.
 #      Not in the default parts. best_unrolled_per_layer_bf16_grads: the same with the per-layer
-#      state (part best_unrolled_per_layer's), whose gradients need no stack at all
+#      state (part best_unrolled_per_layer's), whose gradients need no stack at all.
+#      best_unrolled_per_layer_kept (the thirty-eighth session): part best_unrolled_per_layer with
+#      train.cast_params=bf16_kernels_kept, the bfloat16 copies kept in the state and written by
+#      the update, so no step casts its masters (248.7 GB a step in the deviceless compile,
+#      against 273.2 stacked and 255.3 per-layer). No profile. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -234,6 +238,10 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_best_unrolled_per_layer_bf16_grads 330 "$PY" bench/train_step.py --config "$CONFIG" \
         --remat dots_attn --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_and_grads ;;
+    best_unrolled_per_layer_kept)  # per-layer state, the bfloat16 copies kept between steps
+      part train_step_best_unrolled_per_layer_kept 330 "$PY" bench/train_step.py --config "$CONFIG" \
+        --remat dots_attn --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

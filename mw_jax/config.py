@@ -42,7 +42,7 @@ REMAT_POLICIES = ("none", "full", "dots", "dots_attn")
 INHERIT_REMAT = "inherit"
 REMAT_TOWERS = ("vision", "decoder", "dit")
 MU_DTYPES = ("float32", "bfloat16")  # train.mu_dtype
-CAST_PARAMS = ("none", "bf16_kernels", "bf16_kernels_and_grads")  # train.cast_params
+CAST_PARAMS = ("none", "bf16_kernels", "bf16_kernels_and_grads", "bf16_kernels_kept")  # train.cast_params
 STATE_LAYOUTS = ("stacked", "per_layer")  # train.state_layout
 
 
@@ -53,8 +53,8 @@ def check_train_options(train) -> None:
     if train.mu_dtype not in MU_DTYPES:
         raise ConfigError(f"train.mu_dtype must be 'float32' or 'bfloat16', got {train.mu_dtype!r}")
     if train.cast_params not in CAST_PARAMS:
-        raise ConfigError("train.cast_params must be 'none', 'bf16_kernels' or 'bf16_kernels_and_grads', "
-                          f"got {train.cast_params!r}")
+        raise ConfigError("train.cast_params must be 'none', 'bf16_kernels', 'bf16_kernels_and_grads' or "
+                          f"'bf16_kernels_kept', got {train.cast_params!r}")
     if train.state_layout not in STATE_LAYOUTS:
         raise ConfigError(f"train.state_layout must be 'stacked' or 'per_layer', got {train.state_layout!r}")
     if int(train.per_layer_min_size) < 0:
@@ -288,6 +288,10 @@ class TrainConfig:
     # respect to the bfloat16 copies, so they stay bfloat16 (the values the backward's bfloat16
     # products give) until AdamW converts them as it reads them: half the bytes for the
     # gradient stacks, the norm and the update's reads (training.make_grad_fn).
+    # "bf16_kernels_kept": as bf16_kernels_and_grads, with the bfloat16 copies kept in the train
+    # state (TrainState.compute_params) and written by the update that writes the float32
+    # masters, so the forward reads them instead of casting: the same values, 2 bytes a cast
+    # parameter more memory; checkpoints leave the copies out (training.make_train_step).
     cast_params: str = "none"
     # how the train step holds the scanned towers' stacked parameters and Adam moments on the
     # device: "stacked" (default: as the policy and every checkpoint do, one array per stack

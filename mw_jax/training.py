@@ -1,7 +1,8 @@
 """Sharded training: TrainState, optimizer, the jitted step and the training loop.
 
-* :class:`TrainState` ``(step, params, opt_state, rng)`` is a pytree. Parameters are float32
-  masters; the policy casts to ``cfg.model.dtype`` internally for compute.
+* :class:`TrainState` ``(step, params, opt_state, rng, compute_params)`` is a pytree. Parameters
+  are float32 masters; the policy casts to ``cfg.model.dtype`` internally for compute
+  (``compute_params``, None unless ``train.cast_params="bf16_kernels_kept"``: bfloat16 copies).
 * :func:`make_optimizer`: global-norm clipping then AdamW (optax defaults b1 0.9, b2 0.999,
   eps 1e-8; weight decay on arrays of rank >= 2 only; first moment in ``train.mu_dtype``),
   learning rate linear warm-up over ``train.warmup_steps`` then constant or cosine decay to 0
@@ -75,6 +76,10 @@ class TrainState:
     params: Any  # float32 master parameters
     opt_state: Any
     rng: jax.Array  # uint32[2] base key; step keys are fold_in(rng, step)
+    # train.cast_params="bf16_kernels_kept": bfloat16 copies of the leaves the model casts
+    # (param_cast.kept_copies: nested dicts of those leaves), written with the params by each
+    # update; derived from them, so checkpoints leave them out. None otherwise.
+    compute_params: Any = None
 
 
 def make_schedule(train_cfg) -> optax.Schedule:
@@ -190,24 +195,28 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
     bfloat16 product's, with no sum to lose precision in). The step converts them back to
     float32 as the norm and AdamW read them, so a gradient stack, and each read of it, is half
     the bytes.
+
+    ``train.cast_params="bf16_kernels_kept"`` is ``bf16_kernels_and_grads`` whose bfloat16 copies
+    come from the train state: ``grad_fn(params, batch, rng, copies)`` with ``copies`` from
+    :func:`mw_jax.param_cast.kept_copies` (without them it casts, as ``bf16_kernels_and_grads``).
     """
     check_train_options(cfg.train)
     mode = cfg.train.cast_params
 
-    def grad_fn(params, batch, rng):
+    def grad_fn(params, batch, rng, copies=None):
         if mode == "none":
             return jax.value_and_grad(lambda p: policy.compute_loss(p, batch, rng), has_aux=True)(params)
-        if hasattr(policy, "cast_on_use_mask"):  # train.state_layout=per_layer (_StackedForward)
-            mask = policy.cast_on_use_mask(params, batch, rng, dtype=jnp.bfloat16)
-        else:
-            mask = param_cast.cast_on_use_mask(policy.compute_loss, params, batch, rng, dtype=jnp.bfloat16)
+        if mode == "bf16_kernels_kept" and copies is not None:  # the state's copies, cast by the last update
+            cast = param_cast.with_kept_copies(params, copies)
+            return jax.value_and_grad(lambda c: policy.compute_loss(c, batch, rng), has_aux=True)(cast)
+        mask = cast_mask(policy, params, batch, rng)
         log.info("train.cast_params=%s: casting %s to bfloat16 once per step", mode,
                  param_cast.describe(params, mask))
         if not any(jax.tree_util.tree_leaves(mask)):
             log.warning("train.cast_params=%s casts nothing (model.dtype=%s: no parameter is cast to "
                         "bfloat16 by the model)", mode, cfg.model.dtype)
 
-        if mode == "bf16_kernels_and_grads":  # differentiate with respect to the bfloat16 copies
+        if mode in ("bf16_kernels_and_grads", "bf16_kernels_kept"):  # with respect to the bf16 copies
             cast = param_cast.cast_leaves(params, mask, jnp.bfloat16)
             return jax.value_and_grad(lambda c: policy.compute_loss(c, batch, rng), has_aux=True)(cast)
 
@@ -217,6 +226,15 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
         return jax.value_and_grad(loss_fn, has_aux=True)(params)
 
     return grad_fn
+
+
+def cast_mask(policy, params, batch, rng) -> Any:
+    """The leaves ``train.cast_params`` casts to bfloat16: :func:`mw_jax.param_cast.cast_on_use_mask`
+    of ``policy.compute_loss``, or the policy's own ``cast_on_use_mask`` (:class:`_StackedForward`,
+    the per-layer state). Arguments may be arrays or ``jax.ShapeDtypeStruct``."""
+    if hasattr(policy, "cast_on_use_mask"):
+        return policy.cast_on_use_mask(params, batch, rng, dtype=jnp.bfloat16)
+    return param_cast.cast_on_use_mask(policy.compute_loss, params, batch, rng, dtype=jnp.bfloat16)
 
 
 def _as_float32(tree):
@@ -373,6 +391,13 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     layer's arrays, and with the scans unrolled no large gradient stack is ever concatenated,
     so no barrier is needed. The values are the stacked step's (tests/test_scan.py);
     checkpoints keep the stacked layout (:attr:`TrainStep.to_saved`, :attr:`TrainStep.from_saved`).
+
+    ``cfg.train.cast_params="bf16_kernels_kept"`` adds ``TrainState.compute_params``: the
+    bfloat16 copies of the leaves the model casts (:func:`cast_mask`, found once here from
+    ``policy.fake_batch(1)``'s shapes), in the step's layout. The step's forward reads them and
+    its update writes them from the new float32 masters, so no step casts the masters it was
+    given; the values are ``bf16_kernels_and_grads``'s. Saved states leave them out
+    (``to_saved``) and ``from_saved`` / ``init`` cast them.
     """
     from mw_jax.scan import join_stacks, split_stacks
 
@@ -381,7 +406,9 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     tx, schedule = make_optimizer(cfg.train)  # checks train.state_layout too (check_train_options)
     per_layer = cfg.train.state_layout == "per_layer"
     min_size = int(cfg.train.per_layer_min_size)
-    grad_fn = make_grad_fn(_StackedForward(policy, min_size) if per_layer else policy, cfg)
+    loss_policy = _StackedForward(policy, min_size) if per_layer else policy
+    grad_fn = make_grad_fn(loss_policy, cfg)
+    keep_copies = cfg.train.cast_params == "bf16_kernels_kept"
     materialise_grads = (stacks_unrolled_grads(cfg.model) and not per_layer) if grads_barrier is None \
         else grads_barrier
 
@@ -390,8 +417,14 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params),
                           rng=rng)
 
-    def device_layout(state):
+    def step_layout(state):
         return relayout_state(state, lambda t: split_stacks(t, min_size)) if per_layer else state
+
+    def device_layout(state):  # the step's layout, with the bfloat16 copies where kept
+        state = step_layout(state)
+        if keep_copies:
+            state = state.replace(compute_params=param_cast.kept_copies(state.params, copies_mask))
+        return state
 
     def state_from_params(params, rng):
         return device_layout(saved_from_params(params, rng))
@@ -406,7 +439,18 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     rng_shape = jax.ShapeDtypeStruct((2,), jnp.uint32)
     saved_shapes = jax.eval_shape(saved_init, rng_shape)  # policy.init traced once
     saved_shardings = shd.tree_shardings(saved_shapes, mesh, rules)
-    if per_layer:
+    copies_mask = None
+    if keep_copies:
+        if not hasattr(policy, "fake_batch"):
+            raise ConfigError("train.cast_params=bf16_kernels_kept needs a policy with fake_batch (the "
+                              "batch's shapes, to find the leaves to keep copies of)")
+        example = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
+                                         policy.fake_batch(1, seed=0))
+        layout_params = jax.eval_shape(step_layout, saved_shapes).params if per_layer else saved_shapes.params
+        copies_mask = cast_mask(loss_policy, layout_params, example, rng_shape)
+        log.info("train.cast_params=bf16_kernels_kept: the state keeps bfloat16 copies of %s",
+                 param_cast.describe(layout_params, copies_mask))
+    if per_layer or keep_copies:
         state_shapes = jax.eval_shape(device_layout, saved_shapes)
         state_shardings = shd.tree_shardings(state_shapes, mesh, rules)
     else:
@@ -418,7 +462,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     def step_fn(state: TrainState, batch):
         with shd.activation_mesh(mesh):
             step_rng = jax.random.fold_in(state.rng, state.step)
-            (loss, metrics), grads = grad_fn(state.params, batch, step_rng)
+            (loss, metrics), grads = grad_fn(state.params, batch, step_rng, copies=state.compute_params)
             grads = jax.lax.with_sharding_constraint(grads, param_shardings)
             if materialise_grads:  # the stacks' gradients written once (stacks_unrolled_grads)
                 grads = jax.lax.optimization_barrier(grads)
@@ -430,7 +474,9 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             metrics["grad_norm"] = global_norm(grads)
             metrics["param_norm"] = global_norm(params)
             metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
-            new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
+            copies = param_cast.kept_copies(params, copies_mask) if keep_copies else None
+            new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
+                                      compute_params=copies)
         return new_state, metrics
 
     opts = {"compiler_options": compiler_options} if compiler_options else {}
@@ -440,12 +486,17 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     step = jax.jit(step_fn, in_shardings=(state_shardings, batch_sharding),
                    out_shardings=(state_shardings, repl), donate_argnums=(0,), **opts)
     if per_layer:
-        to_saved = jax.jit(lambda s: relayout_state(s, join_stacks), in_shardings=(state_shardings,),
-                           out_shardings=saved_shardings, **opts)
+        to_saved = jax.jit(lambda s: relayout_state(s.replace(compute_params=None), join_stacks),
+                           in_shardings=(state_shardings,), out_shardings=saved_shardings, **opts)
+    elif keep_copies:
+        to_saved = _without_copies
+    else:
+        to_saved = _same_state
+    if per_layer or keep_copies:
         from_saved = jax.jit(device_layout, in_shardings=(saved_shardings,), out_shardings=state_shardings,
                              **opts)
     else:
-        to_saved = from_saved = _same_state
+        from_saved = _same_state
     return TrainStep(mesh=mesh, init=init, init_from_params=init_from_params, step=step,
                      state_shapes=state_shapes, state_shardings=state_shardings,
                      batch_sharding=batch_sharding, optimizer=tx, schedule=schedule,
@@ -455,6 +506,10 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
 
 def _same_state(state: TrainState) -> TrainState:
     return state
+
+
+def _without_copies(state: TrainState) -> TrainState:
+    return state.replace(compute_params=None)
 
 
 # ----------------------------------------------------------------------------- data

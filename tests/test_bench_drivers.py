@@ -172,6 +172,15 @@ def test_short_best_unrolled_bf16_grads_is_best_unrolled_with_bf16_kernel_gradie
     assert "--profile-steps" not in calls[1]
 
 
+def test_short_best_unrolled_per_layer_kept_keeps_the_bf16_copies(tmp_path):
+    _, scripts = _run("short.sh", tmp_path,
+                      SHORT_PARTS="best_unrolled_per_layer_bf16_grads best_unrolled_per_layer_kept")
+    assert scripts == ["bench/train_step.py"] * 2
+    calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert set(calls[1]) - set(calls[0]) == {"train.cast_params=bf16_kernels_kept"}
+    assert set(calls[0]) - set(calls[1]) == {"train.cast_params=bf16_kernels_and_grads"}
+
+
 def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_unrolled best_latency best_latency_unrolled",
                       XLA_FLAGS="--xla_keep=1")

@@ -57,7 +57,8 @@ def test_options_are_validated_by_name():
     assert (ok.model.remat, ok.train.mu_dtype, ok.train.cast_params) == ("dots_attn", "bfloat16", "bf16_kernels")
     for item, match in (("model.remat=dots_attention", r"model.remat .*'dots_attn'.*got 'dots_attention'"),
                         ("train.mu_dtype=float16", r"train.mu_dtype must be 'float32' or 'bfloat16', got 'float16'"),
-                        ("train.cast_params=all", r"train.cast_params must be 'none', 'bf16_kernels' or 'bf16_kernels_and_grads', got 'all'")):
+                        ("train.cast_params=all", r"train.cast_params must be 'none', 'bf16_kernels', "
+                                                  r"'bf16_kernels_and_grads' or 'bf16_kernels_kept', got 'all'")):
         with pytest.raises(ConfigError, match=match):
             load_config("tiny", [item])
 
@@ -249,13 +250,21 @@ def test_bf16_kernel_gradients_train_like_the_float32_ones():
     the stacked layout and, through the stacked loss's mask, in the per-layer one), and two
     steps reach bf16_kernels's state bit for bit (the float32 gradients there are those bfloat16
     values converted; the step converts them before the norm and AdamW, whose second moment
-    would otherwise square them in bfloat16)."""
+    would otherwise square them in bfloat16).
+
+    bf16_kernels_kept, stacked and per-layer, reaches the same state through a save between
+    the steps (to_saved drops the kept copies, from_saved casts them again), and its state's
+    copies are the new masters cast, one for each leaf the mask casts, which the forward reads
+    (zeroed, they change the loss)."""
     base = [*BF16_SCANNED, "model.use_aimg=false", "model.use_hrc=false", "model.scan_unroll=2",
             "train.weight_decay=1.0"]
     variants = {"cast": ["train.cast_params=bf16_kernels"],
                 "grads": ["train.cast_params=bf16_kernels_and_grads"],
                 "grads_per_layer": ["train.cast_params=bf16_kernels_and_grads", "train.state_layout=per_layer",
-                                    "train.per_layer_min_size=1024"]}
+                                    "train.per_layer_min_size=1024"],
+                "kept": ["train.cast_params=bf16_kernels_kept"],
+                "kept_per_layer": ["train.cast_params=bf16_kernels_kept", "train.state_layout=per_layer",
+                                   "train.per_layer_min_size=1024"]}
     mesh = shd.make_mesh(1, 1, jax.devices()[:1])
     rng = jax.random.PRNGKey(3)
     params = batches = None
@@ -271,10 +280,39 @@ def test_bf16_kernel_gradients_train_like_the_float32_ones():
         fwd = training._StackedForward(policy, 1024) if "per_layer" in name else policy
         grads = jax.eval_shape(training.make_grad_fn(fwd, cfg), state.params, ts.shard(batches[0]), rng)[1]
         bf16_grads[name] = sum(g.dtype == BF16 for g in jax.tree_util.tree_leaves(grads))
-        for b in batches:
+        for i, b in enumerate(batches):
+            if i and name.startswith("kept"):  # a save and a restore between the steps
+                state = ts.from_saved(jax.device_put(jax.device_get(ts.to_saved(state)), ts.saved_shardings))
             state, _ = ts.step(state, ts.shard(b))
+        if name.startswith("kept"):
+            copies = jax.device_get(state.compute_params)
+            leaves = jax.tree_util.tree_leaves(copies)
+            assert len(leaves) == bf16_grads[name.replace("kept", "grads")]
+            assert all(c.dtype == BF16 for c in leaves)
+            params_now = jax.device_get(state.params)
+            jax.tree_util.tree_map(np.testing.assert_array_equal, copies,
+                                   param_cast.kept_copies(params_now, _kept_mask(params_now, copies)))
+        else:
+            assert state.compute_params is None
         states[name] = jax.device_get(ts.to_saved(state))
+        if name == "kept":  # the forward reads the kept copies, not the masters
+            losses = []
+            for zeroed in (False, True):
+                s = ts.from_saved(jax.device_put(states[name], ts.saved_shardings))
+                if zeroed:
+                    s = s.replace(compute_params=jax.tree_util.tree_map(jnp.zeros_like, s.compute_params))
+                losses.append(float(ts.step(s, ts.shard(batches[0]))[1]["loss"]))
+            assert losses[0] != losses[1]
     assert bf16_grads["cast"] == 0 and bf16_grads["grads"] > 30
     assert bf16_grads["grads_per_layer"] > bf16_grads["grads"]  # a layer's array each, for the large leaves
-    for name in ("grads", "grads_per_layer"):
+    assert bf16_grads["kept"] == bf16_grads["grads"] and bf16_grads["kept_per_layer"] == bf16_grads["grads_per_layer"]
+    for name in ("grads", "grads_per_layer", "kept", "kept_per_layer"):
+        assert states[name].compute_params is None
         jax.tree_util.tree_map(np.testing.assert_array_equal, states[name], states["cast"])
+
+
+def _kept_mask(params, copies):
+    """The bool tree shaped like ``params`` that is True where ``copies`` holds a leaf."""
+    if isinstance(params, dict):
+        return {k: _kept_mask(v, (copies or {}).get(k)) for k, v in params.items()}
+    return copies is not None
