@@ -377,7 +377,11 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     ``compiler_options`` go to every ``jax.jit`` (e.g. ``{"xla_backend_optimization_level": 0}``
     makes CPU compiles ~2x faster in tests).
     The step's metrics are the policy's (``loss``, ``act_loss``, ``motion_loss``) plus
-    ``grad_norm`` (before clipping), ``param_norm`` and ``lr`` (of the step's update).
+    ``grad_norm`` (before clipping), ``param_norm`` (of the parameters the step read, before its
+    update) and ``lr`` (of the step's update). The norm of the step's input, not of its output,
+    because XLA then reads the parameters for it in the update's own fusion: of the updated ones,
+    with the per-layer state or the kept copies, it made a second pass over them (6.5-8 GB and
+    570-950 launches a step more in the full config's deviceless H200 compile; docs/PERFORMANCE.md).
     ``grads_barrier``: put the gradients behind an optimisation barrier before the update; None
     (the default) does where :func:`stacks_unrolled_grads` says so and the state is stacked.
     False is for benchmarks' A/B (bench/train_step.py's ``TRAIN_STEP_GRADS_BARRIER=off``); the
@@ -472,7 +476,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             metrics = dict(metrics)
             metrics["loss"] = loss
             metrics["grad_norm"] = global_norm(grads)
-            metrics["param_norm"] = global_norm(params)
+            metrics["param_norm"] = global_norm(state.params)  # the update's input: see the docstring
             metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
             copies = param_cast.kept_copies(params, copies_mask) if keep_copies else None
             new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
