@@ -379,9 +379,10 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
     The step's metrics are the policy's (``loss``, ``act_loss``, ``motion_loss``) plus
     ``grad_norm`` (before clipping), ``param_norm`` (of the parameters the step read, before its
     update) and ``lr`` (of the step's update). The norm of the step's input, not of its output,
-    because XLA then reads the parameters for it in the update's own fusion: of the updated ones,
-    with the per-layer state or the kept copies, it made a second pass over them (6.5-8 GB and
-    570-950 launches a step more in the full config's deviceless H200 compile; docs/PERFORMANCE.md).
+    because XLA then reads the parameters for it in the update's own fusion: of the updated ones
+    it made more passes (in the full config's deviceless H200 compile, 0.9 GB and 222 launches a
+    step more with the per-layer state; 7.4 GB and 387 with the kept bf16 copies too, whose casts
+    took the norm out of the update's fusion; docs/PERFORMANCE.md, "Kept bfloat16 copies").
     ``grads_barrier``: put the gradients behind an optimisation barrier before the update; None
     (the default) does where :func:`stacks_unrolled_grads` says so and the state is stacked.
     False is for benchmarks' A/B (bench/train_step.py's ``TRAIN_STEP_GRADS_BARRIER=off``); the
