@@ -186,6 +186,22 @@ def _scan_xs_dtypes(jaxpr):
     return out
 
 
+def test_kept_copies_hold_the_masked_leaves_only():
+    params = {"a": {"kernel": jnp.ones((2, 3)), "scale": jnp.ones(3)}, "b": {"bias": jnp.ones(2)}}
+    mask = {"a": {"kernel": True, "scale": False}, "b": {"bias": False}}
+    copies = param_cast.kept_copies(params, mask)
+    assert jax.tree_util.tree_structure(copies) == jax.tree_util.tree_structure({"a": {"kernel": 0}})
+    assert copies["a"]["kernel"].dtype == jnp.bfloat16
+    merged = param_cast.with_kept_copies(params, copies)
+    assert merged["a"]["kernel"].dtype == jnp.bfloat16 and merged["a"]["scale"].dtype == jnp.float32
+    assert merged["b"]["bias"] is params["b"]["bias"]
+    assert param_cast.kept_copies(params, jax.tree_util.tree_map(lambda _: False, mask)) is None
+    with pytest.raises(KeyError, match="'c'"):
+        param_cast.with_kept_copies(params, {"c": {"kernel": jnp.ones(1)}})
+    with pytest.raises(ValueError, match=r"shape \(3, 2\) for a parameter of shape \(2, 3\)"):
+        param_cast.with_kept_copies(params, {"a": {"kernel": jnp.ones((3, 2))}})
+
+
 def test_cast_params_mask_of_the_tiny_policy():
     """What the model casts itself (kernels, embeddings, bf16 Dense biases, RMSNorm and layer scales)
     is cast; what it computes in float32 is not; and the cast happens before the scans."""
