@@ -385,6 +385,9 @@ def validate(cfg: Config) -> None:
             f"token grid {m.visual_grid}"
         )
     check_train_options(cfg.train)
+    if cfg.train.state_layout == "per_layer" and not m.scan_layers:
+        raise ConfigError("train.state_layout='per_layer' needs model.scan_layers=true: it splits the "
+                          "scanned towers' stacks, and unscanned towers hold one array per layer already")
     if cfg.eval.execute_steps > m.action_horizon:
         raise ConfigError("eval.execute_steps must be <= model.action_horizon")
 

@@ -61,6 +61,8 @@ def test_options_are_validated_by_name():
                                                   r"'bf16_kernels_and_grads' or 'bf16_kernels_kept', got 'all'")):
         with pytest.raises(ConfigError, match=match):
             load_config("tiny", [item])
+    with pytest.raises(ConfigError, match=r"train.state_layout='per_layer' needs model.scan_layers=true"):
+        load_config("tiny", ["model.scan_layers=false", "train.state_layout=per_layer"])
 
 
 def test_bench_refuses_overrides_its_own_flags_set():
