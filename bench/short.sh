@@ -97,7 +97,7 @@
 #      best_unrolled_per_layer_kept (the thirty-eighth session): part best_unrolled_per_layer with
 #      train.cast_params=bf16_kernels_kept, the bfloat16 copies kept in the state and written by
 #      the update, so no step casts its masters (248.7 GB a step in the deviceless compile,
-#      against 273.2 stacked and 255.3 per-layer). No profile. Not in the default parts
+#      against 273.1 stacked and 254.4 per-layer). No profile. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
