@@ -29,6 +29,7 @@ import jax
 import jax.extend
 import jax.numpy as jnp
 import numpy as np
+from flax import traverse_util
 
 log = logging.getLogger(__name__)
 
@@ -124,33 +125,25 @@ def describe(params: Any, mask: Any) -> str:
 def kept_copies(params: Any, mask: Any, dtype=jnp.bfloat16) -> Any:
     """The leaves of ``params`` where ``mask`` is True, cast to ``dtype``, as nested dicts of
     those leaves only (``train.cast_params="bf16_kernels_kept"``: the copies the train state keeps
-    between steps). ``params`` is nested dicts (flax's parameter trees); a dict none of whose
-    leaves is masked is left out."""
-    if isinstance(params, dict):
-        out = {}
-        for key, value in params.items():
-            sub = kept_copies(value, mask[key], dtype)
-            if sub is not None:
-                out[key] = sub
-        return out or None
-    if isinstance(params, (list, tuple)):
-        raise TypeError(f"kept_copies: parameter trees are nested dicts, got a {type(params).__name__}")
-    return params.astype(dtype) if mask else None
+    between steps), or None where no leaf is masked. ``params`` is nested dicts (flax's parameter
+    trees)."""
+    flat_mask = traverse_util.flatten_dict(mask)
+    copies = {k: v.astype(dtype) for k, v in traverse_util.flatten_dict(params).items() if flat_mask[k]}
+    return traverse_util.unflatten_dict(copies) if copies else None
 
 
 def with_kept_copies(params: Any, copies: Any) -> Any:
     """``params`` with each leaf that ``copies`` (:func:`kept_copies`) holds replaced by its copy;
-    a key of ``copies`` that ``params`` lacks is an error."""
+    a path of ``copies`` that ``params`` lacks, or a copy of another shape, is an error."""
     if copies is None:
         return params
-    if not isinstance(params, dict) or not isinstance(copies, dict):
-        if isinstance(copies, dict) or isinstance(params, dict):
-            raise ValueError("with_kept_copies: the copies' tree does not match the parameters'")
-        if np.shape(params) != np.shape(copies):
-            raise ValueError(f"with_kept_copies: a copy of shape {np.shape(copies)} for a parameter of "
-                             f"shape {np.shape(params)}")
-        return copies
-    missing = sorted(set(copies) - set(params))
+    flat = traverse_util.flatten_dict(params, keep_empty_nodes=True)
+    flat_copies = traverse_util.flatten_dict(copies)
+    missing = sorted(set(flat_copies) - set(flat))
     if missing:
         raise KeyError(f"with_kept_copies: copies of parameters that do not exist: {missing}")
-    return {key: with_kept_copies(value, copies.get(key)) for key, value in params.items()}
+    for k, c in flat_copies.items():
+        if np.shape(flat[k]) != np.shape(c):
+            raise ValueError(f"with_kept_copies: a copy of shape {np.shape(c)} for a parameter of "
+                             f"shape {np.shape(flat[k])} ({'/'.join(map(str, k))})")
+    return traverse_util.unflatten_dict({**flat, **flat_copies})
