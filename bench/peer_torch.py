@@ -28,7 +28,9 @@ Training step (global batch on one device): bf16 autocast, AdamW (lr 1e-5, wd 0,
 on CUDA), grad-norm clip 1.0, activation checkpointing in the vision and decoder layers
 (transformers) and in every DiT block (torch.utils.checkpoint, non-reentrant); loss =
 flow matching (tau in {1..100}/100) + 0.05 * motion KL. Median step time over ``--steps``
-after 3 warm-up steps, each step synchronised; model FLOPs from bench/flops.py (the same
+after 3 warm-up steps, each step synchronised, then ``--steps`` more back to back with one
+synchronisation at the end ("back to back ms", their mean, as bench/train_step.py's column of
+that name); model FLOPs from bench/flops.py (the same
 formula as the mw_jax side); its own MFU column divides by the card's vendor bf16 peak, where
 bench/train_step.py's divides by the matmul it measures (bench/suite.sh prints both against
 both). ``--compile`` adds a ``torch.compile`` variant of the loss function (forward + AOT
@@ -638,12 +640,20 @@ def bench_train(cfg, device, args, report, compiled: bool):
         loss = step()
         _sync(device)
         times.append(time.perf_counter() - t)
+    # back to back: as bench/train_step.py's "back to back" (one synchronisation after all the
+    # steps), so the host's launches of a step overlap the device's work on the one before
+    t = time.perf_counter()
+    for _ in range(args.steps):
+        loss = step()
+    _sync(device)
+    back_to_back = (time.perf_counter() - t) / args.steps
     med = statistics.median(times)
     flops = train_flops_per_sample(cfg)
     peak, _ = peak_for(device_name(device))
     row = {"part": "train", "impl": "torch", "variant": variant, "batch": B,
            "seq_len": decoder_tokens(cfg), "vision_tokens": vision_tokens(cfg), "dtype": f"{args.dtype} autocast, fp32 master",
            "step_ms": 1e3 * med, "p90_ms": 1e3 * _pct(times, 0.9), "samples_per_s": B / med,
+           "back_to_back_ms": 1e3 * back_to_back,
            "train_gflop_per_sample": flops / 1e9, "model_tflops": flops * B / med / 1e12,
            "mfu_pct": (100 * flops * B / med / 1e12 / peak) if peak else None,
            "peak_mem_gib": (torch.cuda.max_memory_allocated(device) / 2 ** 30) if device.type == "cuda" else None,
@@ -766,11 +776,12 @@ def format_table(rep) -> str:
              f"CUDA {v.get('cuda')}, python {v['python']}; config {rep['config']}"]
     tr = [r for r in rep["rows"] if r["part"] == "train"]
     if tr:
-        lines += ["", "| peer train | batch | seq (dec/vis) | dtype | step ms (p90) | samples/s | model TFLOP/s | MFU % vs vendor peak | peak GiB | first step s | loss |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["", "| peer train | batch | seq (dec/vis) | dtype | step ms (p90) | back to back ms | samples/s | model TFLOP/s | MFU % vs vendor peak | peak GiB | first step s | loss |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in tr:
             lines.append(f"| {r['variant']} | {r['batch']} | {r['seq_len']}/{r['vision_tokens']} | {r['dtype']} | "
-                         f"{r['step_ms']:.1f} ({r['p90_ms']:.1f}) | {r['samples_per_s']:.2f} | {r['model_tflops']:.1f} | "
+                         f"{r['step_ms']:.1f} ({r['p90_ms']:.1f}) | {_f(r.get('back_to_back_ms'), '.1f')} | "
+                         f"{r['samples_per_s']:.2f} | {r['model_tflops']:.1f} | "
                          f"{_f(r['mfu_pct'], '.1f')} | {_f(r['peak_mem_gib'], '.2f')} | {r['first_step_s']:.1f} | {r['loss']:.4f} |")
     la = [r for r in rep["rows"] if r["part"] == "latency"]
     if la:

@@ -292,6 +292,12 @@ for name in ("train_step", "train_step_cudnn", "quick_step"):
                                    if "mfu" in r else f"its own matmul not measured ({r.get('cut', 'cut')})")
                 + (f", HFU(XLA) {100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "") + f"; loss {r['loss']:.3f}")
             found = True
+            if r.get("step_s_pipelined"):  # one block_until_ready after all the steps (train.py's rate)
+                b2b = r["step_s_pipelined"]
+                add("train step", "jax", label + ", back to back", r["batch"], r.get("dtype", "") + " compute, fp32 params",
+                    1e3 * b2b, None, r["batch"] / b2b, tflop * r["batch"] / b2b / 1e12,
+                    (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
+                    f"mean of the steps dispatched back to back; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms")
             pr = r.get("profile") or {}
             if "busy_ms" in pr:  # --profile-steps: where the device time went (bench/xprof_summary.py)
                 tot = pr["kernel_sum_ms"] or 1.0
@@ -318,6 +324,11 @@ for name in ("peer_train", "peer_train_compile"):
         add("train step", "torch", r["variant"], r["batch"], r["dtype"], r["step_ms"], r["p90_ms"],
             r["samples_per_s"], r["model_tflops"], r["peak_mem_gib"], r["first_step_s"],
             f"{st(name)}; loss {r['loss']:.3f}")
+        if r.get("back_to_back_ms"):
+            b2b = r["back_to_back_ms"]
+            add("train step", "torch", r["variant"] + ", back to back", r["batch"], r["dtype"], b2b, None,
+                r["batch"] / (b2b / 1e3), tflop * r["batch"] / (b2b / 1e3) / 1e12, r["peak_mem_gib"],
+                r["first_step_s"], "mean of the steps run back to back, one synchronisation")
     for n in d.get("notes", []):
         rows.append(f"| train step | torch | note | | | | | | | | | | | {n[:200]} |")
 

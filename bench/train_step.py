@@ -15,8 +15,12 @@ item's peak and one OOM does not end the sweep). A child: builds the config with
 the item's remat settings and ``train.batch_size=--batch``; creates the parameters and
 optimizer state directly on device (``jax.jit(init, out_shardings=...)``); compiles the
 step (timed); runs ``--warmup`` steps, then ``--steps`` timed steps, each ended by
-``block_until_ready``; reads the device's peak memory; frees the state and times an
-``--matmul``^3 bf16 matmul (the achievable peak of this device, measured in the same run).
+``block_until_ready`` ("step ms", the median, and "dispatch ms", the median time until the call
+returned), then ``--steps`` more dispatched back to back with one ``block_until_ready`` at the end
+("back to back ms", their mean: the rate of train.py's loop, which keeps one step in flight, so
+the host's dispatch overlaps the device's work); reads the device's peak memory; frees the state
+and times an ``--matmul``^3 bf16 matmul (the achievable peak of this device, measured in the
+same run).
 
 FLOPs (per train step, "model FLOPs", no recompute) with B the batch, T_v = (448/14)^2 + 1
 vision tokens, N_v visual tokens after pixel shuffle, S = L + N_a decoder tokens (prompt
@@ -30,7 +34,7 @@ incl. image placeholders, then the action queries), H the action horizon:
           mask is applied, not skipped)
     model FLOPs = 3 * B * fwd   (backward = 2 x forward); embeddings lookups count 0.
 
-MFU = model FLOPs / step time / measured bf16 matmul rate. "HFU (XLA)" uses the compiled
+MFU = model FLOPs / step time ("step ms") / measured bf16 matmul rate. "HFU (XLA)" uses the compiled
 step's own ``cost_analysis()['flops']`` instead, which includes remat recomputation; it is
 left out ("-") under ``model.scan_layers``, where XLA counts each scanned tower's body once.
 tokens/s counts decoder tokens (B * S per step). The table is printed last.
@@ -259,17 +263,21 @@ def run_child(args) -> dict:
     for _ in range(args.warmup):
         state, metrics = compiled(state, batch)
     jax.block_until_ready(state)
-    times = []
+    times, dispatch = [], []
     for _ in range(args.steps):
         t = time.perf_counter()
         state, metrics = compiled(state, batch)
+        dispatch.append(time.perf_counter() - t)
         jax.block_until_ready((state, metrics))
         times.append(time.perf_counter() - t)
     result["loss"] = float(metrics["loss"])
     result["step_s"] = statistics.median(times)
     result["step_s_min"] = min(times)
+    result["dispatch_s"] = statistics.median(dispatch)
+    state, result["step_s_pipelined"] = time_back_to_back(compiled, state, batch, args.steps)
     result["peak_bytes"] = _peak_bytes(device)
-    phase(f"median step {result['step_s'] * 1e3:.1f} ms")
+    phase(f"median step {result['step_s'] * 1e3:.1f} ms (its dispatch {result['dispatch_s'] * 1e3:.1f} ms); "
+          f"back to back {result['step_s_pipelined'] * 1e3:.1f} ms a step")
     fl = model_flops_per_sample(cfg, ts.saved_shapes.params, decoder_tokens)
     result["model_flops"] = 3.0 * args.batch * sum(fl.values())
     result["flops_by_component"] = {k: 3.0 * args.batch * v for k, v in fl.items()}
@@ -290,6 +298,22 @@ def run_child(args) -> dict:
     if result["xla_flops"]:
         result["hfu_xla"] = result["xla_flops"] / result["step_s"] / result["matmul_flops_per_s"]
     return result
+
+
+def time_back_to_back(compiled, state, batch, steps: int) -> tuple[object, float]:
+    """(the new state, seconds per step) over ``steps`` steps dispatched back to back, one
+    ``block_until_ready`` at the end: the host prepares the next step while the device runs
+    this one, as in train.py's loop (``training.train_loop`` keeps one step in flight), so a
+    step's host-side dispatch (``dispatch_s``, which grows with the state's number of arrays)
+    is hidden unless it is longer than the step itself."""
+    import jax
+
+    jax.block_until_ready(state)
+    t = time.perf_counter()
+    for _ in range(steps):
+        state, metrics = compiled(state, batch)
+    jax.block_until_ready((state, metrics))
+    return state, (time.perf_counter() - t) / steps
 
 
 def profile_steps(args, compiled, state, batch) -> tuple[dict, object]:
@@ -332,6 +356,10 @@ def versions() -> dict:
     return out
 
 
+def _ms(seconds):
+    return "-" if seconds is None else f"{seconds * 1e3:.1f}"
+
+
 def _fmt_bytes(b):
     return "-" if b is None else f"{b / 2**30:.2f} GiB"
 
@@ -353,15 +381,16 @@ def print_table(results: list[dict], args) -> None:
         print(f"{matmul}; model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP "
               f"(decoder tokens/sample {r0['decoder_tokens']})")
     # MFU here divides by the matmul measured in this process; peer_torch.py's by the vendor peak
-    cols = ["remat", "step ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
+    cols = ["remat", "step ms", "back to back ms", "dispatch ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
     rows = []
     errors = []
     for r in results:
         if "error" in r:
-            rows.append([r["remat"], "error (below)", "", "", "", "", "", "", ""])
+            rows.append([r["remat"], "error (below)", "", "", "", "", "", "", "", "", ""])
             errors.append(f"remat={r['remat']} error: {r['error']}")
             continue
-        rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", f"{r['samples_per_s']:.2f}",
+        rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", _ms(r.get("step_s_pipelined")),
+                     _ms(r.get("dispatch_s")), f"{r['samples_per_s']:.2f}",
                      f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%" if "mfu" in r else "-",
                      f"{100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "-",
                      _fmt_bytes(r["peak_bytes"]), f"{r.get('init_s', float('nan')):.1f}", f"{r['compile_s']:.1f}"])

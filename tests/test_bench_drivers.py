@@ -259,7 +259,8 @@ def test_train_step_keeps_a_timing_its_child_printed_before_the_timeout(monkeypa
     assert len(kept) == 1 and kept[0]["step_s"] == PARTIAL_STEP["step_s"]
     assert kept[0]["cut"] == "timeout after 150 s, at: 146.9s measuring the matmul ceiling"
     row = next(ln for ln in out.splitlines() if ln.startswith("dots_attn"))
-    assert row.split()[1:3] == ["189.8", "84.29"] and row.split()[4] == "-"  # step ms, samples/s; no MFU
+    # step ms, back to back ms and dispatch ms (not measured before the cut), samples/s; no MFU
+    assert row.split()[1:5] == ["189.8", "-", "-", "84.29"] and row.split()[6] == "-"
     assert "matmul not measured (cut)" in out and "cut after its timing" in out
 
 
@@ -272,3 +273,17 @@ def test_suite_summary_reports_a_cut_train_step_without_its_own_mfu(tmp_path):
                   SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
     row = next(ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln)
     assert "| 189.80 |" in row and "its own matmul not measured (timeout after 190 s, at: x)" in row
+
+
+def test_suite_summary_puts_the_back_to_back_rate_beside_the_synchronised_one(tmp_path):
+    import json
+
+    result = tmp_path / "result.txt"
+    step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1801, "dispatch_s": 0.0093}
+    result.write_text("BENCH_RESULT " + json.dumps(step) + "\n")
+    out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+                  SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
+    rows = [ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln]
+    assert len(rows) == 2 and "| 189.80 |" in rows[0]
+    assert "back to back" in rows[1] and "| 180.10 |" in rows[1] and "| 88.84 |" in rows[1]  # 16 / 0.1801
+    assert "one step's dispatch 9.3 ms" in rows[1]
