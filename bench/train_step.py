@@ -75,7 +75,9 @@ def parse_args(argv=None):
                         "the device time goes (bench/xprof_summary.py); 0: no profile")
     p.add_argument("--profile-dir", default=None, help="trace directory (default: a temporary one)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    # intermixed: an option after an override (`... train.x=1 --timeout 190 train.y=2`, as a
+    # suite's SUITE_TRAIN_STEP_ARGS plus an appended override) is parsed, not refused
+    args = p.parse_intermixed_args(argv)
     try:  # the tower keys the items set (the child appends them, so they would silently win too)
         item_keys = {o.split("=", 1)[0] for item in remat_items(args.remat) for o in remat_overrides(item)[1:]}
     except ValueError as e:

@@ -287,3 +287,31 @@ def test_suite_summary_puts_the_back_to_back_rate_beside_the_synchronised_one(tm
     assert len(rows) == 2 and "| 189.80 |" in rows[0]
     assert "back to back" in rows[1] and "| 180.10 |" in rows[1] and "| 88.84 |" in rows[1]  # 16 / 0.1801
     assert "one step's dispatch 9.3 ms" in rows[1]
+
+
+def test_back_to_back_timing_runs_every_step_and_returns_the_last_state():
+    import jax
+    import jax.numpy as jnp
+
+    from bench import train_step
+
+    calls = []
+
+    def step(state, batch):
+        calls.append(1)  # counted at trace time only: the jitted step below is traced once
+        return state + batch, {"loss": state}
+
+    compiled = jax.jit(step, donate_argnums=0).lower(jnp.zeros(()), jnp.ones(())).compile()
+    state, seconds = train_step.time_back_to_back(compiled, jnp.zeros(()), jnp.ones(()), 7)
+    assert float(state) == 7.0 and seconds > 0 and len(calls) == 1
+
+
+def test_train_step_takes_an_option_after_the_overrides():
+    # run 39's call 5 lost its step to "unrecognized arguments": SUITE_TRAIN_STEP_ARGS had
+    # `--timeout 115` between two overrides
+    from bench import train_step
+
+    args = train_step.parse_args(["--config", "full", "model.scan_unroll=28", "--timeout", "115",
+                                  "train.state_layout=per_layer"])
+    assert args.overrides == ["model.scan_unroll=28", "train.state_layout=per_layer"]
+    assert args.timeout == 115 and args.config == "full"
