@@ -3,7 +3,8 @@
 #   ceilings -> mw_jax train step -> peer train (eager) -> mw_jax latency -> peer latency (eager)
 #   -> masks (if bench/masks.py exists) -> mw_jax train step with cuDNN ViT attention
 #   -> peer torch.compile train / latency (if time is left)
-# then one combined markdown table (card, versions) printed last.
+# then one combined markdown table (card, versions) printed last, and the ratio of mw_jax's
+# fastest row to each peer row of the same part, batch and timing (synchronised or back to back).
 #
 #   [OUT=dir] bash bench/suite.sh            # from the repo root
 #
@@ -245,7 +246,10 @@ peak, hbm = peak_for(device or "")
 mm = {k: v.get("matmul_tflops") for k, v in ceil.items() if "error" not in v}
 
 rows = []
+timed = []  # (part, impl, variant, batch, median ms) of every timed row, for the ratios below
 def add(part, impl, variant, batch, dtype, med, p90, sps, tflops, peak_gib, comp, stat):
+    if med:
+        timed.append((part, impl, variant, batch, med))
     mfu = f(100 * tflops / peak) if (tflops and peak) else "-"
     ref = mm.get(impl)
     mfu_m = f(100 * tflops / ref) if (tflops and ref) else "-"
@@ -380,5 +384,26 @@ print()
 print("| part | impl | variant | batch | dtype | median ms | p90 ms | samples/s | model TFLOP/s | MFU % | MFU % vs matmul | peak GiB | compile / first s | status |")
 print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 print("\n".join(rows))
+
+# mw_jax's fastest row against each peer row of the same part, batch and timing (a train step
+# synchronised, or back to back): the peer's time over mw_jax's, > 1 where mw_jax is faster
+ratios = []
+for part in ("train step", "latency obs->chunk"):
+    for b2b in (False, True):
+        for batch in sorted({t[3] for t in timed if t[0] == part}, key=str):
+            same = [t for t in timed if t[0] == part and t[3] == batch and t[2].endswith(", back to back") == b2b]
+            ours = min((t for t in same if t[1] == "jax"), key=lambda t: t[4], default=None)
+            if ours is None:
+                continue
+            for t in (t for t in same if t[1] == "torch"):
+                ratios.append(f"| {part}{', back to back' if b2b else ''} | {batch} | {ours[2]} | {ours[4]:.2f} | "
+                              f"{t[2]} | {t[4]:.2f} | {t[4] / ours[4]:.2f}x |")
+if ratios:
+    print()
+    print("mw_jax's fastest row against each peer row (same part, batch and timing; the ratio is the peer's time over mw_jax's):")
+    print()
+    print("| part | batch | mw_jax | ms | peer | ms | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(ratios))
 PYEOF
 echo "logs and JSON in $OUTDIR${RETURN:+ (packed into $RETURN/suite.tgz)}; total $(( $(date +%s) - START ))s"

@@ -22,6 +22,10 @@ def _stub(tmp_path):
                     f'echo "TRAIN_STEP_GRADS_BARRIER=${{TRAIN_STEP_GRADS_BARRIER:-}}" >> "{tmp_path / "barrier.log"}"\n'
                     # a train_step.py result for the summary, where a test gives one
                     f'if [ "$1" = bench/train_step.py ] && [ -n "${{STUB_TRAIN_RESULT:-}}" ]; then cat "$STUB_TRAIN_RESULT"; fi\n'
+                    # a peer_torch.py report, written where its --json names, where a test gives one
+                    'if [ "$1" = bench/peer_torch.py ] && [ -n "${STUB_PEER_RESULT:-}" ]; then\n'
+                    '  prev=; for a in "$@"; do [ "$prev" = --json ] && cp "$STUB_PEER_RESULT" "$a"; prev=$a; done\n'
+                    'fi\n'
                     'echo "stub ran $1"\n')  # into the part's log
     stub.chmod(0o755)
     return stub, log
@@ -315,3 +319,26 @@ def test_train_step_takes_an_option_after_the_overrides():
                                   "train.state_layout=per_layer"])
     assert args.overrides == ["model.scan_unroll=28", "train.state_layout=per_layer"]
     assert args.timeout == 115 and args.config == "full"
+
+
+def test_suite_summary_gives_the_ratio_to_each_peer_row_of_the_same_timing(tmp_path):
+    import json
+
+    result = tmp_path / "result.txt"
+    step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1909, "dispatch_s": 0.0575}
+    result.write_text("BENCH_RESULT " + json.dumps(step) + "\n")
+    row = {"part": "train", "impl": "torch", "batch": 16, "seq_len": 300, "vision_tokens": 1025,
+           "dtype": "bfloat16 autocast, fp32 master", "p90_ms": 264.3, "model_tflops": 278.6,
+           "mfu_pct": 28.2, "peak_mem_gib": 31.2, "first_step_s": 170.5, "loss": 1.41}
+    peer = {"device": "FAKE GPU", "versions": {}, "notes": [], "rows": [
+        {**row, "variant": "torch.compile", "step_ms": 263.85, "samples_per_s": 60.64, "back_to_back_ms": 260.34}]}
+    (tmp_path / "peer.json").write_text(json.dumps(peer))
+    out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train masks jax_latency peer_latency peer_latency_compile",
+                  SUITE_CUDNN="0", SUITE_COMPILE="1", STUB_TRAIN_RESULT=str(result),
+                  STUB_PEER_RESULT=str(tmp_path / "peer.json"))
+    text = (out / "summary.md").read_text()
+    ratios = text[text.index("| part | batch | mw_jax | ms | peer | ms | ratio |"):].splitlines()[2:]
+    assert ratios == [  # synchronised against synchronised (189.8 ms), back to back against back to back
+        "| train step | 16 | train_step.py, remat=dots_attn | 189.80 | torch.compile | 263.85 | 1.39x |",
+        "| train step, back to back | 16 | train_step.py, remat=dots_attn, back to back | 190.90 | "
+        "torch.compile, back to back | 260.34 | 1.36x |"]
