@@ -289,18 +289,18 @@ for name in ("train_step", "train_step_cudnn", "quick_step"):
             r = json.loads(line[len("BENCH_RESULT "):])
             sps = r["samples_per_s"]
             label = f"train_step.py, remat={r['remat']}" + (", ViT attention cudnn" if name.endswith("cudnn") else "")
-            add("train step", "jax", label, r["batch"], r.get("dtype", "") + " compute, fp32 params",
-                1e3 * r["step_s"], None, sps, tflop * sps / 1e12,
-                (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
+            dtype = r.get("dtype", "") + " compute, fp32 params"
+            peak_gib = (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None
+            add("train step", "jax", label, r["batch"], dtype,
+                1e3 * r["step_s"], None, sps, tflop * sps / 1e12, peak_gib, r["compile_s"],
                 f"{st(name)}; " + (f"its MFU {100 * r['mfu']:.1f}% of its matmul {r['matmul_flops_per_s'] / 1e12:.0f} TFLOP/s"
                                    if "mfu" in r else f"its own matmul not measured ({r.get('cut', 'cut')})")
                 + (f", HFU(XLA) {100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "") + f"; loss {r['loss']:.3f}")
             found = True
             if r.get("step_s_pipelined"):  # one block_until_ready after all the steps (train.py's rate)
                 b2b = r["step_s_pipelined"]
-                add("train step", "jax", label + ", back to back", r["batch"], r.get("dtype", "") + " compute, fp32 params",
-                    1e3 * b2b, None, r["batch"] / b2b, tflop * r["batch"] / b2b / 1e12,
-                    (r["peak_bytes"] / 2 ** 30) if r.get("peak_bytes") else None, r["compile_s"],
+                add("train step", "jax", label + ", back to back", r["batch"], dtype,
+                    1e3 * b2b, None, r["batch"] / b2b, tflop * r["batch"] / b2b / 1e12, peak_gib, r["compile_s"],
                     f"mean of the steps dispatched back to back; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms")
             pr = r.get("profile") or {}
             if "busy_ms" in pr:  # --profile-steps: where the device time went (bench/xprof_summary.py)

@@ -204,11 +204,13 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
     mode = cfg.train.cast_params
 
     def grad_fn(params, batch, rng, copies=None):
+        def grad_at(p):  # (loss, metrics), gradient with respect to p, the tree the loss reads
+            return jax.value_and_grad(lambda q: policy.compute_loss(q, batch, rng), has_aux=True)(p)
+
         if mode == "none":
-            return jax.value_and_grad(lambda p: policy.compute_loss(p, batch, rng), has_aux=True)(params)
+            return grad_at(params)
         if mode == "bf16_kernels_kept" and copies is not None:  # the state's copies, cast by the last update
-            cast = param_cast.with_kept_copies(params, copies)
-            return jax.value_and_grad(lambda c: policy.compute_loss(c, batch, rng), has_aux=True)(cast)
+            return grad_at(param_cast.with_kept_copies(params, copies))
         mask = cast_mask(policy, params, batch, rng)
         log.info("train.cast_params=%s: casting %s to bfloat16 once per step", mode,
                  param_cast.describe(params, mask))
@@ -217,8 +219,7 @@ def make_grad_fn(policy, cfg: Config) -> Callable:
                         "bfloat16 by the model)", mode, cfg.model.dtype)
 
         if mode in ("bf16_kernels_and_grads", "bf16_kernels_kept"):  # with respect to the bf16 copies
-            cast = param_cast.cast_leaves(params, mask, jnp.bfloat16)
-            return jax.value_and_grad(lambda c: policy.compute_loss(c, batch, rng), has_aux=True)(cast)
+            return grad_at(param_cast.cast_leaves(params, mask, jnp.bfloat16))
 
         def loss_fn(p):
             return policy.compute_loss(param_cast.cast_leaves(p, mask, jnp.bfloat16), batch, rng)
