@@ -121,8 +121,9 @@ def remat_block(cls, remat: str, prevent_cse: bool = True):
     """Wrap a block class with nn.remat according to ``remat`` ("none" | "full" | "dots" |
     "dots_attn"; :data:`mw_jax.config.REMAT_POLICIES`, :func:`checkpoint_policy`).
 
-    ``prevent_cse=False`` is for a block body under ``nn.scan`` (mw_jax/scan.py), where the
-    scan already keeps XLA from merging the recomputation away.
+    ``prevent_cse=False`` is for a block body under a rolled ``nn.scan`` (mw_jax/scan.py),
+    where the loop already keeps XLA from merging the recomputation away; an unrolled scan
+    keeps the barrier (mw_jax.scan.scanned_blocks).
     """
     policy = checkpoint_policy(remat)  # raises on an unknown name
     if remat == "none":

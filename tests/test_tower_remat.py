@@ -95,3 +95,26 @@ def test_bench_remat_items_name_tower_policies():
                  ["--remat", "dots+decoder=none", "model.decoder.remat=full"]):  # the item would win silently
         with pytest.raises(SystemExit):
             train_step.parse_args(argv)
+
+
+def _compiled_dots(overrides) -> int:
+    """Dot instructions in the tiny loss gradient as XLA compiles it (after CSE)."""
+    cfg = load_config("tiny", [*SHAPE, *overrides])
+    policy = MotionWeavePolicy(cfg)
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    batch = policy.fake_batch(2, seed=0)
+    grad = jax.jit(jax.grad(lambda p: policy.compute_loss(p, batch, jax.random.PRNGKey(1))[0]))
+    return grad.lower(params).compile().as_text().count(" dot(")
+
+
+def test_remat_still_recomputes_when_the_scans_are_unrolled():
+    """With no layer loop left (scan_unroll >= the layer count) the forward and the backward
+    share one computation, where XLA's CSE merged a block's recomputed forward into the
+    original and so undid the policy (the H100 step of run 40 had the same temporaries under
+    remat none, dots_attn and per-tower mixes). The recomputed attention dots must survive."""
+    unrolled = ["model.scan_unroll=64", "model.dit.scan_unroll=64"]
+    none, dots = (_compiled_dots([*unrolled, f"model.remat={r}"]) for r in ("none", "dots"))
+    assert dots > none, (dots, none)
+    # the rolled loop (one block body a tower) never merged them: the control
+    rolled_none, rolled_dots = (_compiled_dots([f"model.remat={r}"]) for r in ("none", "dots"))
+    assert rolled_dots > rolled_none, (rolled_dots, rolled_none)
