@@ -227,10 +227,13 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
         out[name] = counts, _host(new_state.params), {k: float(v) for k, v in metrics.items()}
     ((loops_s, barriers_s), params_s, met_s), ((loops_r, barriers_r), params_r, met_r) = out["scanned"], out["unrolled"]
     assert loops_s - loops_r == 6  # the ViT's, the decoder's and the DiT's scans, forward and backward
-    assert barriers_r == barriers_s + 1  # the gradients' barrier, in the unrolled step only
+    # the gradients' barrier, in the unrolled step only: one more than with it off (the unrolled
+    # remat bodies keep their CSE barriers, mw_jax.scan.scanned_blocks, which the rolled ones drop)
     off = training.make_train_step(pr, pr.cfg, mesh, RULES, FAST_CPU_COMPILE, grads_barrier=False)
     state = off.init_from_params(params, rng)
-    assert off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier") == barriers_s
+    barriers_off = off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier")
+    assert barriers_r == barriers_off + 1, (barriers_r, barriers_off)
+    assert barriers_s == 0 and barriers_off > 0, (barriers_s, barriers_off)
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
         assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
     assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)
