@@ -134,6 +134,11 @@ B=${SHORT_BATCH:-16}
 # run 19's fastest settings (H200): the step at 220.4 ms, the policy at 14.36 / 95.59 ms (batch 1 / 25)
 BEST_MODEL="model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn"
 BEST_STEP="$BEST_MODEL train.mu_dtype=bfloat16"
+# the unrolled parts' remat: none. Until 1654133 an unrolled tower's remat was merged away by
+# XLA's CSE, so runs 33-40 timed the best_unrolled* parts with "dots_attn" and no recompute; the
+# nearest program since is remat none (the deviceless H200 compile: 248.0 GB a step against
+# 248.7; remat dots_attn, recomputing now, 267.1 GB and 8.3 GiB fewer temporaries; run 40)
+UNROLLED_REMAT=none
 BEST_LATENCY="$BEST_MODEL model.euler_unroll=true model.dit.scan_unroll=12"
 # SHORT_KEEP_TRACES=1: the best parts keep their traces and compiled HLO (--profile-dir) under
 # $S/traces, each packed as its part ends into $OUT/trace_NAME.tgz, for bench/xprof_summary.py offline
@@ -220,27 +225,27 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       TRAIN_STEP_ADAM=optax part train_step_best_optax 150 "$PY" bench/train_step.py --config "$CONFIG" \
         --remat dots_attn --batch "$B" --steps 20 --timeout 145 $BEST_STEP ;;
     best_unrolled)  # part best, no while loop: the towers' and the DiT's scans unrolled (same params)
-      part train_step_best_unrolled 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn --batch "$B" \
+      part train_step_best_unrolled 330 "$PY" bench/train_step.py --config "$CONFIG" --remat $UNROLLED_REMAT --batch "$B" \
         --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled) $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
     best_unrolled_nobarrier)  # part best_unrolled without its gradients' optimisation barrier: its A/B
       TRAIN_STEP_GRADS_BARRIER=off part train_step_best_unrolled_nobarrier 330 "$PY" bench/train_step.py \
-        --config "$CONFIG" --remat dots_attn --batch "$B" --steps 20 --timeout 325 \
+        --config "$CONFIG" --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 \
         $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 ;;
     best_unrolled_per_layer)  # part best_unrolled with the state one array per layer: no gradient stacks
-      part train_step_best_unrolled_per_layer 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn \
+      part train_step_best_unrolled_per_layer 330 "$PY" bench/train_step.py --config "$CONFIG" --remat $UNROLLED_REMAT \
         --batch "$B" --steps 20 --profile-steps 2 --timeout 325 $(trace_args train_step_best_unrolled_per_layer) \
         $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 train.state_layout=per_layer ;;
     best_unrolled_bf16_grads)  # part best_unrolled with bfloat16 kernel gradients
-      part train_step_best_unrolled_bf16_grads 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots_attn \
+      part train_step_best_unrolled_bf16_grads 330 "$PY" bench/train_step.py --config "$CONFIG" --remat $UNROLLED_REMAT \
         --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 model.dit.scan_unroll=12 \
         train.cast_params=bf16_kernels_and_grads ;;
     best_unrolled_per_layer_bf16_grads)  # both: per-layer state, bfloat16 kernel gradients
       part train_step_best_unrolled_per_layer_bf16_grads 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat dots_attn --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_and_grads ;;
     best_unrolled_per_layer_kept)  # per-layer state, the bfloat16 copies kept between steps
       part train_step_best_unrolled_per_layer_kept 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat dots_attn --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \

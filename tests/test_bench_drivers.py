@@ -192,9 +192,11 @@ def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
     args = [c[0].split() for c in calls]
     # the step: the best step's args (its 2-step profile too, since run 35), the towers' and the
-    # DiT's scans unrolled
-    assert set(args[1]) - set(args[0]) == {"model.scan_unroll=28", "model.dit.scan_unroll=12", "325"}
-    assert set(args[0]) - set(args[1]) == {"145"}  # and its child's longer timeout
+    # DiT's scans unrolled, and remat none: unrolled, dots_attn recomputes since 1654133, and none
+    # is the program the unrolled rows of runs 33-40 timed
+    assert set(args[1]) - set(args[0]) == {"model.scan_unroll=28", "model.dit.scan_unroll=12", "325", "none"}
+    assert set(args[0]) - set(args[1]) == {"145", "dots_attn"}  # and its child's longer timeout
+    assert args[1][args[1].index("--remat") + 1] == "none"
     assert args[1][args[1].index("--profile-steps") + 1] == "2"
     # the policy: the best policy's args (the DiT already unrolled) with the towers unrolled too
     json_less = [{a for a in x if not a.endswith(".json")} for x in args[2:]]  # each part its own --json
