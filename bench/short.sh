@@ -97,7 +97,11 @@
 #      best_unrolled_per_layer_kept (the thirty-eighth session): part best_unrolled_per_layer with
 #      train.cast_params=bf16_kernels_kept, the bfloat16 copies kept in the state and written by
 #      the update, so no step casts its masters (248.7 GB a step in the deviceless compile,
-#      against 273.1 stacked and 254.4 per-layer). No profile. Not in the default parts
+#      against 273.1 stacked and 254.4 per-layer). No profile. Not in the default parts.
+#      best_unrolled_per_layer_kept_triton (the fortieth session): that part with
+#      --xla_gpu_experimental_enable_fusion_block_level_rewriter=true, XLA's Triton emitter for
+#      the loop and reduction fusions (norms, bias gradients, AdamW) in place of its native ones:
+#      SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_triton" is its A/B
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -245,6 +249,13 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_and_grads ;;
     best_unrolled_per_layer_kept)  # per-layer state, the bfloat16 copies kept between steps
       part train_step_best_unrolled_per_layer_kept 330 "$PY" bench/train_step.py --config "$CONFIG" \
+        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
+    best_unrolled_per_layer_kept_triton)  # that part with XLA's Triton block-level fusions
+      # (fortieth session: in the deviceless H200 compile, jax 0.10.2, 2206 of the step's native
+      # loop and reduction fusions become Triton fusions; the same 5073 launches and 248.0 GB)
+      XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_experimental_enable_fusion_block_level_rewriter=true" \
+        part train_step_best_unrolled_per_layer_kept_triton 330 "$PY" bench/train_step.py --config "$CONFIG" \
         --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning

@@ -344,3 +344,15 @@ def test_suite_summary_gives_the_ratio_to_each_peer_row_of_the_same_timing(tmp_p
         "| train step | 16 | train_step.py, remat=dots_attn | 189.80 | torch.compile | 263.85 | 1.39x |",
         "| train step, back to back | 16 | train_step.py, remat=dots_attn, back to back | 190.90 | "
         "torch.compile, back to back | 260.34 | 1.36x |"]
+
+
+def test_short_triton_part_is_the_kept_part_with_the_block_level_rewriter(tmp_path):
+    _, scripts = _run("short.sh", tmp_path,
+                      SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_triton",
+                      XLA_FLAGS="--xla_keep=1")
+    assert scripts == ["bench/train_step.py"] * 2
+    calls = [line.split("\t") for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert calls[0][0] == calls[1][0]  # the same command line
+    assert calls[0][1] == "XLA_FLAGS=--xla_keep=1"
+    assert calls[1][1].split() == ["XLA_FLAGS=--xla_keep=1",
+                                   "--xla_gpu_experimental_enable_fusion_block_level_rewriter=true"]

@@ -110,8 +110,8 @@ def _compiled_dots(overrides) -> int:
 def test_remat_still_recomputes_when_the_scans_are_unrolled():
     """With no layer loop left (scan_unroll >= the layer count) the forward and the backward
     share one computation, where XLA's CSE merged a block's recomputed forward into the
-    original and so undid the policy (the H100 step of run 40 had the same temporaries under
-    remat none, dots_attn and per-tower mixes). The recomputed attention dots must survive."""
+    original and so undid the policy (run 40's H100 step had the same temporaries under remat
+    dots_attn and under tower-wise none mixes). The recomputed attention dots must survive."""
     unrolled = ["model.scan_unroll=64", "model.dit.scan_unroll=64"]
     none, dots = (_compiled_dots([*unrolled, f"model.remat={r}"]) for r in ("none", "dots"))
     assert dots > none, (dots, none)
