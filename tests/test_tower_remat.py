@@ -4,7 +4,8 @@ model.remat for one tower each ("inherit", the default, keeps model.remat).
 Structural, from the tiny policy's loss jaxpr (nothing is compiled or run): each scanned tower's
 block body is wrapped in jax.checkpoint with the policy its config names, or not wrapped at all
 for "none". That values and gradients do not change under a mix is checked with the other step
-options in tests/test_step_options.py (its second variant puts the DiT under "full").
+options in tests/test_step_options.py (its second variant puts the DiT under "full"). One test
+compiles: that the recomputation survives XLA with the scans unrolled.
 """
 
 import jax
