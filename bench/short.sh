@@ -39,7 +39,8 @@
 #      plus the 22.3 GiB of parameters and moments, too much for 80 GB and not for 141.
 #      options_cast: --remat dots,dots_attn with train.mu_dtype=bfloat16
 #      train.cast_params=bf16_kernels. options_tests: tests/test_remat_attention.py,
-#      test_attention_impl.py, test_decoder_attention.py, test_dit_kernels.py and test_bf16_error.py on the GPU's jax (GPU-only
+#      test_attention_impl.py, test_decoder_attention.py, test_dit_kernels.py, test_bf16_error.py and
+#      test_vision_options.py on the GPU's jax (GPU-only
 #      cuDNN/Pallas checks cover the tower padding and the decoder's packed rows; the fused-kernel
 #      policy matches jax internals by name). Not in the default parts: SHORT_PARTS=options
 #   0b. decoder_cudnn: the train step (remat=dots, 2-step profile) and policy latency with the
@@ -102,6 +103,12 @@
 #      --xla_gpu_experimental_enable_fusion_block_level_rewriter=true, XLA's Triton emitter for
 #      the loop and reduction fusions (norms, bias gradients, AdamW) in place of its native ones:
 #      SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_triton" is its A/B
+#      best_unrolled_per_layer_kept_vit (the forty-first session): that part with the ViT's
+#      LayerNorm gradient from saved statistics and its q/k/v as three products
+#      (model.vision.norm_backward=saved_stats model.vision.qkv_product=separate; the same params
+#      and gradients): 13.8 GB a step less outside the matmuls in the deviceless compile, 335
+#      launches more. SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_vit"
+#      is its A/B
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -187,7 +194,7 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       # no -x, and -rf: run 34's -x stopped at the first failure and hid five more. 330 s: the
       # 47 tests took 216 s of pytest on one H200 (run 35) and did not finish in 240 s on another
       part test_remat_attention 330 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
-        tests/test_decoder_attention.py tests/test_dit_kernels.py tests/test_bf16_error.py ;;
+        tests/test_decoder_attention.py tests/test_dit_kernels.py tests/test_bf16_error.py tests/test_vision_options.py ;;
     decoder_cudnn)
       profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn
       part latency_decoder_cudnn 110 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
@@ -258,6 +265,11 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         part train_step_best_unrolled_per_layer_kept_triton 330 "$PY" bench/train_step.py --config "$CONFIG" \
         --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
+    best_unrolled_per_layer_kept_vit)  # that part with the ViT's LayerNorm VJP and three q/k/v products
+      part train_step_best_unrolled_per_layer_kept_vit 330 "$PY" bench/train_step.py --config "$CONFIG" \
+        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept \
+        model.vision.norm_backward=saved_stats model.vision.qkv_product=separate ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

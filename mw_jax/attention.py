@@ -155,7 +155,8 @@ class ProjectionParams(nn.Module):
         return kernel, bias
 
 
-def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_init=nn.initializers.lecun_normal()):
+def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_init=nn.initializers.lecun_normal(),
+                      separate: bool = False):
     """Several projections of one x (..., width) as one product with their kernels side by side:
     ``features`` holds one tuple per name (widths may differ: the decoder's grouped-query k and v
     are narrower than q) -> a tuple of (..., *features[i]), each with the params
@@ -163,13 +164,28 @@ def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_i
     GPU the product is one GEMM and one bias kernel, where separate projections leave XLA's
     merged GEMM and a bias kernel each. Each leaf is cast to ``dtype`` before it is reshaped and
     concatenated, so it stays a leaf used only through its cast (``train.cast_params``,
-    mw_jax.param_cast)."""
+    mw_jax.param_cast).
+
+    ``separate=True`` (``model.vision.qkv_product=separate``): the same params and values, one
+    product per name, each with its bias add. At the ViT's widths XLA keeps the three GEMMs
+    (their bias in cuBLAS's epilogue) and writes q, k and v where cuDNN's attention reads them:
+    no split of the product's output, and in the backward no concatenate of the three
+    gradients, for three GEMMs in place of one each way (docs/PERFORMANCE.md, "The ViT's
+    LayerNorm and q/k/v")."""
     features = [tuple(f) for f in features]
     if len(features) != len(names):
         raise ValueError(f"fused_projections: {len(features)} feature tuples for {len(names)} names {names}")
     w = x.shape[-1]
     sizes = [math.prod(f) for f in features]
     kb = [ProjectionParams(f, use_bias, kernel_init, name=n)(w) for n, f in zip(names, features)]
+    if separate:
+        outs = []
+        for (k, b), s, f in zip(kb, sizes, features):
+            y = x.astype(dtype) @ k.astype(dtype).reshape(w, s)
+            if use_bias:
+                y = y + b.astype(dtype).reshape(s)
+            outs.append(y.reshape(*y.shape[:-1], *f))
+        return tuple(outs)
     y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, s) for (k, _), s in zip(kb, sizes)], axis=1)
     if use_bias:
         y = y + jnp.concatenate([b.astype(dtype).reshape(s) for (_, b), s in zip(kb, sizes)])

@@ -86,6 +86,13 @@ class VisionConfig:
     attention_impl: str | None = None
     # this tower's remat policy: "inherit" (model.remat) or one of REMAT_POLICIES
     remat: str = "inherit"
+    # the blocks' LayerNorm gradient: "autodiff" (jax's) or "saved_stats" (a custom VJP laid out
+    # for XLA's GPU fusions, the same gradients to float32 rounding: mw_jax.vision.
+    # layer_norm_saved_stats). Neither is a checkpoint property.
+    norm_backward: str = "autodiff"
+    # the attention's q/k/v: "fused" (one product, then split) or "separate" (three products,
+    # the same params: mw_jax.attention.fused_projections)
+    qkv_product: str = "fused"
 
     @property
     def grid(self) -> int:
@@ -366,6 +373,11 @@ def validate(cfg: Config) -> None:
         if impl == "cudnn" and m.dtype == "float32":
             raise ConfigError(f"model.{tower}.attention_impl='cudnn' needs model.dtype bfloat16 or float16 "
                               "(cuDNN's fused attention)")
+    if m.vision.norm_backward not in ("autodiff", "saved_stats"):
+        raise ConfigError(f"model.vision.norm_backward must be 'autodiff' or 'saved_stats', "
+                          f"got {m.vision.norm_backward!r}")
+    if m.vision.qkv_product not in ("fused", "separate"):
+        raise ConfigError(f"model.vision.qkv_product must be 'fused' or 'separate', got {m.vision.qkv_product!r}")
     if m.vision.image_size % m.vision.patch_size:
         raise ConfigError("model.vision.image_size must be a multiple of model.vision.patch_size")
     if (m.vision.grid * m.projector.downsample_ratio) % 1:

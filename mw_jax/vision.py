@@ -28,6 +28,7 @@ params are one ``layers/...`` subtree with a leading layer axis (mw_jax/scan.py 
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -155,23 +156,85 @@ class RMSNorm(nn.Module):
         return (scale.astype(in_dtype) * xf.astype(in_dtype)).astype(in_dtype)
 
 
+NORM_BACKWARDS = ("autodiff", "saved_stats")  # VisionConfig.norm_backward
+
+
 class LayerNorm(nn.Module):
-    """LayerNorm with float32 statistics (two-pass variance); params scale/bias; output in ``dtype``."""
+    """LayerNorm with float32 statistics (two-pass variance); params scale/bias; output in ``dtype``.
+
+    ``backward``: "autodiff" (jax's gradient of :func:`layer_norm`) or "saved_stats"
+    (:func:`layer_norm_saved_stats`, the same gradients to float32 rounding)."""
 
     eps: float = 1e-6
     dtype: Any = jnp.float32
+    backward: str = "autodiff"
 
     @nn.compact
     def __call__(self, x):
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
-        xf = x.astype(jnp.float32)
-        mean = jnp.mean(xf, axis=-1, keepdims=True)
-        xc = xf - mean
-        var = jnp.mean(xc * xc, axis=-1, keepdims=True)
-        y = xc * jax.lax.rsqrt(var + self.eps) * scale + bias
-        return y.astype(self.dtype)
+        if self.backward == "saved_stats":
+            return layer_norm_saved_stats(x, scale, bias, self.eps, jnp.dtype(self.dtype))
+        if self.backward != "autodiff":
+            raise ValueError(f"LayerNorm.backward must be one of {NORM_BACKWARDS}, got {self.backward!r}")
+        return layer_norm(x, scale, bias, self.eps, self.dtype)
+
+
+def _row_stats(x, eps: float):
+    """x (..., C) -> (mean, rstd), each (..., 1) float32; the variance in two passes."""
+    xf = x.astype(jnp.float32)
+    mean = jnp.mean(xf, axis=-1, keepdims=True)
+    xc = xf - mean
+    return mean, jax.lax.rsqrt(jnp.mean(xc * xc, axis=-1, keepdims=True) + eps)
+
+
+def layer_norm(x, scale, bias, eps: float, dtype):
+    """x (..., C), scale and bias (C,) -> (..., C) in ``dtype``: ``(x - mean) * rstd * scale + bias``
+    over the last axis, in float32."""
+    mean, rstd = _row_stats(x, eps)
+    return ((x.astype(jnp.float32) - mean) * rstd * scale + bias).astype(dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def layer_norm_saved_stats(x, scale, bias, eps: float, dtype):
+    """:func:`layer_norm` with a ``custom_vjp`` laid out for XLA's GPU fusions (``model.vision.
+    norm_backward=saved_stats``); the same values and, to float32 rounding, the same gradients
+    (tests/test_vision_options.py).
+
+    The forward saves x and each row's mean and rstd. The backward reduces the scale and bias
+    gradients, ``sum(dy * xhat)`` and ``sum(dy)`` over the rows, from operands passed through an
+    ``optimization_barrier``, so they are computed apart from dx's row reductions. Under
+    autodiff XLA computes ``dy * xhat`` once, in dx's row-wise fusion, writes it as a float32
+    (..., C) tensor and reads it back to reduce it; for the ViT's LayerNorms at batch 16 that is
+    ~134 MB written and read twice per norm. In the deviceless H200 compile of the unrolled step
+    (docs/PERFORMANCE.md, "The ViT's LayerNorm and q/k/v") the tower's 48 norms move 6.6 GB a
+    step less; the forward's statistics become separate kernels (45 launches more a step).
+    """
+    return layer_norm(x, scale, bias, eps, dtype)
+
+
+def _layer_norm_fwd(x, scale, bias, eps, dtype):
+    mean, rstd = _row_stats(x, eps)
+    y = ((x.astype(jnp.float32) - mean) * rstd * scale + bias).astype(dtype)
+    return y, (x, scale, bias, mean, rstd)
+
+
+def _layer_norm_bwd(eps, dtype, res, dy):
+    x, scale, bias, mean, rstd = res
+    lead = tuple(range(x.ndim - 1))
+    # the parameters' gradients from their own copies of the operands (see the docstring)
+    xb, dyb, mean_b, rstd_b = jax.lax.optimization_barrier((x, dy, mean, rstd))
+    dyb = dyb.astype(jnp.float32)
+    dscale = jnp.sum(dyb * ((xb.astype(jnp.float32) - mean_b) * rstd_b), axis=lead)
+    dbias = jnp.sum(dyb, axis=lead)
+    g = dy.astype(jnp.float32) * scale
+    xhat = (x.astype(jnp.float32) - mean) * rstd
+    dx = rstd * (g - jnp.mean(g, axis=-1, keepdims=True) - xhat * jnp.mean(g * xhat, axis=-1, keepdims=True))
+    return dx.astype(x.dtype), dscale.astype(scale.dtype), dbias.astype(bias.dtype)
+
+
+layer_norm_saved_stats.defvjp(_layer_norm_fwd, _layer_norm_bwd)
 
 
 class VisionAttention(nn.Module):
@@ -185,7 +248,8 @@ class VisionAttention(nn.Module):
         c, h = self.cfg.hidden_size, self.cfg.num_heads
         b, t, _ = x.shape
         q, k, v = fused_projections(x, ("q_proj", "k_proj", "v_proj"), ((c,),) * 3, self.dtype, self.cfg.qkv_bias,
-                                    nn.initializers.normal(INIT_STD))  # the params of dense(c, ...)
+                                    nn.initializers.normal(INIT_STD),  # the params of dense(c, ...)
+                                    separate=self.cfg.qkv_product == "separate")
         if self.cfg.use_qk_norm:
             q = RMSNorm(1e-6, name="q_norm")(q)
             k = RMSNorm(1e-6, name="k_norm")(k)
@@ -219,10 +283,10 @@ class VisionBlock(nn.Module):
         ls_init = nn.initializers.constant(self.cfg.layer_scale_init)
         lambda_1 = self.param("lambda_1", ls_init, (c,), jnp.float32)
         lambda_2 = self.param("lambda_2", ls_init, (c,), jnp.float32)
-        a = VisionAttention(self.cfg, self.dtype, name="attention")(
-            LayerNorm(eps, self.dtype, name="layernorm_before")(x))
+        norm = functools.partial(LayerNorm, eps, self.dtype, self.cfg.norm_backward)
+        a = VisionAttention(self.cfg, self.dtype, name="attention")(norm(name="layernorm_before")(x))
         x = x + lambda_1.astype(self.dtype) * a
-        m = VisionMLP(self.cfg, self.dtype, name="mlp")(LayerNorm(eps, self.dtype, name="layernorm_after")(x))
+        m = VisionMLP(self.cfg, self.dtype, name="mlp")(norm(name="layernorm_after")(x))
         return x + lambda_2.astype(self.dtype) * m
 
 
