@@ -177,6 +177,23 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
     assert int(new_state.step) == 1
 
 
+@pytest.mark.slow
+def test_sharded_step_with_the_vits_gradient_options_matches_the_default(setup):
+    """model.vision.norm_backward=saved_stats (a custom VJP with an optimization barrier) and
+    qkv_product=separate, on a 2x4 mesh: the single-device default step's loss, update and
+    gradients (tests/test_vision_options.py checks the tower alone)."""
+    cfg = load_config("tiny", ["train.learning_rate=1e-5", "model.vision.norm_backward=saved_stats",
+                               "model.vision.qkv_product=separate"])
+    ts = training.make_train_step(MotionWeavePolicy(cfg), cfg, shd.make_mesh(2, 4), RULES, FAST_CPU_COMPILE)
+    new_state, metrics = ts.step(jax.device_put(setup["state0"], ts.state_shardings), ts.shard(setup["batch"]))
+    metrics = jax.device_get(metrics)
+    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
+        ref = float(setup["ref_metrics"][k])
+        assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
+    assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
+    assert_same_gradients(setup["ref_mu"], jax.device_get(first_moment(new_state)))
+
+
 def test_model_constrains_activations_to_the_batch_axes():
     """Inside the train step's activation mesh the residual streams of the ViT, decoder and
     DiT and the head inputs carry batch-sharding constraints; outside it, none."""
