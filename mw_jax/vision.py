@@ -209,7 +209,7 @@ def layer_norm_saved_stats(x, scale, bias, eps: float, dtype):
     (..., C) tensor and reads it back to reduce it; for the ViT's LayerNorms at batch 16 that is
     ~134 MB written and read twice per norm. In the deviceless H200 compile of the unrolled step
     (docs/PERFORMANCE.md, "The ViT's LayerNorm and q/k/v") the tower's 48 norms move 6.6 GB a
-    step less; the forward's statistics become separate kernels (45 launches more a step).
+    step less; the forward's statistics become separate kernels (47 launches more a step).
     """
     return layer_norm(x, scale, bias, eps, dtype)
 
