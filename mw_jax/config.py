@@ -64,6 +64,10 @@ def check_train_options(train) -> None:
 # ----------------------------------------------------------------------------- model
 
 
+NORM_BACKWARDS = ("autodiff", "saved_stats")  # VisionConfig.norm_backward (mw_jax.vision.LayerNorm)
+QKV_PRODUCTS = ("fused", "separate")  # VisionConfig.qkv_product (mw_jax.attention.fused_projections)
+
+
 @dataclasses.dataclass(frozen=True)
 class VisionConfig:
     """InternViT encoder. Patches: (image_size / patch_size)^2, plus one CLS token."""
@@ -373,11 +377,10 @@ def validate(cfg: Config) -> None:
         if impl == "cudnn" and m.dtype == "float32":
             raise ConfigError(f"model.{tower}.attention_impl='cudnn' needs model.dtype bfloat16 or float16 "
                               "(cuDNN's fused attention)")
-    if m.vision.norm_backward not in ("autodiff", "saved_stats"):
-        raise ConfigError(f"model.vision.norm_backward must be 'autodiff' or 'saved_stats', "
-                          f"got {m.vision.norm_backward!r}")
-    if m.vision.qkv_product not in ("fused", "separate"):
-        raise ConfigError(f"model.vision.qkv_product must be 'fused' or 'separate', got {m.vision.qkv_product!r}")
+    for key, value, choices in (("norm_backward", m.vision.norm_backward, NORM_BACKWARDS),
+                                ("qkv_product", m.vision.qkv_product, QKV_PRODUCTS)):
+        if value not in choices:
+            raise ConfigError(f"model.vision.{key} must be {' or '.join(map(repr, choices))}, got {value!r}")
     if m.vision.image_size % m.vision.patch_size:
         raise ConfigError("model.vision.image_size must be a multiple of model.vision.patch_size")
     if (m.vision.grid * m.projector.downsample_ratio) % 1:

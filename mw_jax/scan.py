@@ -57,10 +57,10 @@ def scanned_blocks(block_cls, remat: str, length: int, in_axes, unroll: int = 1)
     # so the remat body needs no CSE barrier. Unrolled (unroll > 1, and with no loop left at
     # unroll >= length) the forward and backward copies can share one computation, where CSE
     # would merge them and silently undo the remat policy: the barrier stays on there.
-    prevent_cse = min(int(unroll), length) > 1
-    return nn.scan(remat_block(Step, remat, prevent_cse=prevent_cse), variable_axes={"params": 0}, split_rngs={"params": True},
+    unroll = min(int(unroll), length)
+    return nn.scan(remat_block(Step, remat, prevent_cse=unroll > 1), variable_axes={"params": 0}, split_rngs={"params": True},
                    in_axes=(nn.broadcast,) * in_axes if isinstance(in_axes, int) else tuple(in_axes),
-                   length=length, unroll=min(int(unroll), length))
+                   length=length, unroll=unroll)
 
 
 def _layer_index(key: str, prefix: str) -> int | None:

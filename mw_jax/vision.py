@@ -38,7 +38,7 @@ import jax.numpy as jnp
 
 from mw_jax.activations import gelu_exact
 from mw_jax.attention import ATTENTION_OUT, fused_projections, name_attention_out, self_attention
-from mw_jax.config import REMAT_POLICIES, VisionConfig
+from mw_jax.config import NORM_BACKWARDS, REMAT_POLICIES, VisionConfig
 from mw_jax.sharding import constrain
 
 INIT_STD = 0.02
@@ -156,9 +156,6 @@ class RMSNorm(nn.Module):
         return (scale.astype(in_dtype) * xf.astype(in_dtype)).astype(in_dtype)
 
 
-NORM_BACKWARDS = ("autodiff", "saved_stats")  # VisionConfig.norm_backward
-
-
 class LayerNorm(nn.Module):
     """LayerNorm with float32 statistics (two-pass variance); params scale/bias; output in ``dtype``.
 
@@ -189,11 +186,14 @@ def _row_stats(x, eps: float):
     return mean, jax.lax.rsqrt(jnp.mean(xc * xc, axis=-1, keepdims=True) + eps)
 
 
+def _normalize(x, mean, rstd, scale, bias, dtype):
+    return ((x.astype(jnp.float32) - mean) * rstd * scale + bias).astype(dtype)
+
+
 def layer_norm(x, scale, bias, eps: float, dtype):
     """x (..., C), scale and bias (C,) -> (..., C) in ``dtype``: ``(x - mean) * rstd * scale + bias``
     over the last axis, in float32."""
-    mean, rstd = _row_stats(x, eps)
-    return ((x.astype(jnp.float32) - mean) * rstd * scale + bias).astype(dtype)
+    return _normalize(x, *_row_stats(x, eps), scale, bias, dtype)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
@@ -216,8 +216,7 @@ def layer_norm_saved_stats(x, scale, bias, eps: float, dtype):
 
 def _layer_norm_fwd(x, scale, bias, eps, dtype):
     mean, rstd = _row_stats(x, eps)
-    y = ((x.astype(jnp.float32) - mean) * rstd * scale + bias).astype(dtype)
-    return y, (x, scale, bias, mean, rstd)
+    return _normalize(x, mean, rstd, scale, bias, dtype), (x, scale, bias, mean, rstd)
 
 
 def _layer_norm_bwd(eps, dtype, res, dy):

@@ -141,6 +141,18 @@ def _max_abs_diff(a, b):
                for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
 
 
+def _assert_equals_the_reference_step(setup, new_state, metrics):
+    """The step's metrics, update and gradients equal the single-device step's (relative for the
+    metrics: grad_norm is ~30 from random parameters)."""
+    metrics = jax.device_get(metrics)
+    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
+        ref = float(setup["ref_metrics"][k])
+        assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
+    assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
+    # the gradients leaf by leaf, from Adam's first moment (tests/adam_gradients.py)
+    assert_same_gradients(setup["ref_mu"], jax.device_get(first_moment(new_state)))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("mesh_data,mesh_fsdp", MESHES)
 def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
@@ -166,14 +178,7 @@ def test_sharded_step_matches_single_device(setup, mesh_data, mesh_fsdp):
         assert all(_norm(x.sharding.spec) == () for x in jax.tree_util.tree_leaves(new_state.params))
     assert _norm(ln.sharding.spec) == ()
 
-    # numerics equal the single-device step (relative: grad_norm is ~30 from random parameters)
-    metrics = jax.device_get(metrics)
-    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
-        ref = float(setup["ref_metrics"][k])
-        assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
-    assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
-    # the gradients leaf by leaf, from Adam's first moment (tests/adam_gradients.py)
-    assert_same_gradients(setup["ref_mu"], jax.device_get(first_moment(new_state)))
+    _assert_equals_the_reference_step(setup, new_state, metrics)
     assert int(new_state.step) == 1
 
 
@@ -186,12 +191,7 @@ def test_sharded_step_with_the_vits_gradient_options_matches_the_default(setup):
                                "model.vision.qkv_product=separate"])
     ts = training.make_train_step(MotionWeavePolicy(cfg), cfg, shd.make_mesh(2, 4), RULES, FAST_CPU_COMPILE)
     new_state, metrics = ts.step(jax.device_put(setup["state0"], ts.state_shardings), ts.shard(setup["batch"]))
-    metrics = jax.device_get(metrics)
-    for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
-        ref = float(setup["ref_metrics"][k])
-        assert abs(float(metrics[k]) - ref) <= 1e-5 * max(1.0, abs(ref)), k
-    assert _max_abs_diff(jax.device_get(new_state.params), setup["ref_params"]) <= 1e-5
-    assert_same_gradients(setup["ref_mu"], jax.device_get(first_moment(new_state)))
+    _assert_equals_the_reference_step(setup, new_state, metrics)
 
 
 def test_model_constrains_activations_to_the_batch_axes():
