@@ -41,7 +41,9 @@ def test_layer_norm_saved_stats_has_autodiffs_values_and_gradients(dtype):
     for out_dtype in (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16)):
         ref = jax.jit(jax.value_and_grad(loss(layer_norm, out_dtype), argnums=(0, 1, 2)))(x, scale, bias)
         got = jax.jit(jax.value_and_grad(loss(layer_norm_saved_stats, out_dtype), argnums=(0, 1, 2)))(x, scale, bias)
-        np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(ref[0]))  # the same forward
+        # the same forward, to float32 rounding: on an H200 XLA fuses the bfloat16 rows' sum
+        # differently around the custom VJP (1.4e-6 apart in run 42); bit-equal on the CPU
+        np.testing.assert_allclose(np.asarray(got[0]), np.asarray(ref[0]), rtol=1e-5, atol=0)
         for g, r, primal in zip(got[1], ref[1], (x, scale, bias)):
             assert g.dtype == r.dtype == primal.dtype
             g, r = np.asarray(g, np.float32), np.asarray(r, np.float32)
