@@ -103,12 +103,16 @@
 #      --xla_gpu_experimental_enable_fusion_block_level_rewriter=true, XLA's Triton emitter for
 #      the loop and reduction fusions (norms, bias gradients, AdamW) in place of its native ones:
 #      SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_triton" is its A/B
+#      (run 42, one H200: 3.3 ms slower both ways, 183.2 against 179.9 ms back to back)
 #      best_unrolled_per_layer_kept_vit (the forty-first session): that part with the ViT's
 #      LayerNorm gradient from saved statistics and its q/k/v as three products
 #      (model.vision.norm_backward=saved_stats model.vision.qkv_product=separate; the same params
 #      and gradients): 13.8 GB a step less outside the matmuls in the deviceless compile, 335
 #      launches more. SHORT_PARTS="best_unrolled_per_layer_kept best_unrolled_per_layer_kept_vit"
-#      is its A/B
+#      is its A/B (run 42, one H200: 179.9 -> 175.9 ms back to back, 198.1 -> 191.0 synchronised)
+#      fastest_profiled (the forty-second session): that part, the README's fastest step, with a
+#      2-step profile after its timed steps (where its device time goes, by kernel class and
+#      kernel; SHORT_KEEP_TRACES=1 keeps the trace). Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
 #      the 540 async memcpys (3.2 GB a call at batch 1) that slice the towers' stacked weights, the
@@ -270,6 +274,12 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept \
         model.vision.norm_backward=saved_stats model.vision.qkv_product=separate ;;
+    fastest_profiled)  # the README's fastest step (part best_unrolled_per_layer_kept_vit), a 2-step profile
+      part train_step_fastest_profiled 330 "$PY" bench/train_step.py --config "$CONFIG" \
+        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
+        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept \
+        model.vision.norm_backward=saved_stats model.vision.qkv_product=separate --profile-steps 2 \
+        $(trace_args train_step_fastest_profiled) ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \

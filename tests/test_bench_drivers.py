@@ -194,6 +194,14 @@ def test_short_vit_part_is_the_kept_part_with_the_vits_norm_vjp_and_three_produc
     assert calls[1][len(calls[0]):] == ["model.vision.norm_backward=saved_stats", "model.vision.qkv_product=separate"]
 
 
+def test_short_fastest_profiled_is_the_vit_part_with_a_two_step_profile(tmp_path):
+    _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best_unrolled_per_layer_kept_vit fastest_profiled")
+    assert scripts == ["bench/train_step.py"] * 2
+    calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert calls[1][:len(calls[0])] == calls[0]
+    assert calls[1][len(calls[0]):] == ["--profile-steps", "2"]
+
+
 def test_short_unrolled_parts_are_the_best_ones_with_no_while_loop(tmp_path):
     _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best best_unrolled best_latency best_latency_unrolled",
                       XLA_FLAGS="--xla_keep=1")
