@@ -197,7 +197,8 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
     options_tests)
       # no -x, and -rf: run 34's -x stopped at the first failure and hid five more. 330 s: the
       # 47 tests took 216 s of pytest on one H200 (run 35) and did not finish in 240 s on another
-      part test_remat_attention 330 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
+      # (its log was test_remat_attention.log until run 42, after the first file)
+      part options_tests 330 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
         tests/test_decoder_attention.py tests/test_dit_kernels.py tests/test_bf16_error.py tests/test_vision_options.py ;;
     decoder_cudnn)
       profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn

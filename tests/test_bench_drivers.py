@@ -194,6 +194,18 @@ def test_short_vit_part_is_the_kept_part_with_the_vits_norm_vjp_and_three_produc
     assert calls[1][len(calls[0]):] == ["model.vision.norm_backward=saved_stats", "model.vision.qkv_product=separate"]
 
 
+def test_short_options_tests_runs_the_gpu_only_test_files_into_its_own_log(tmp_path):
+    out, _ = _run("short.sh", tmp_path, SHORT_PARTS="options_tests")
+    (call,) = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    assert call[:4] == ["-m", "pytest", "-q", "-rf"]
+    files = call[4:]
+    assert "tests/test_vision_options.py" in files and len(files) == 6
+    assert all((REPO / f).is_file() for f in files)
+    with tarfile.open(out / "short.tgz") as tar:
+        names = {pathlib.PurePath(n).name for n in tar.getnames()}
+    assert "options_tests.log" in names
+
+
 def test_short_fastest_profiled_is_the_vit_part_with_a_two_step_profile(tmp_path):
     _, scripts = _run("short.sh", tmp_path, SHORT_PARTS="best_unrolled_per_layer_kept_vit fastest_profiled")
     assert scripts == ["bench/train_step.py"] * 2
