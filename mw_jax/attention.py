@@ -178,18 +178,18 @@ def fused_projections(x, names, features, dtype, use_bias: bool = True, kernel_i
     w = x.shape[-1]
     sizes = [math.prod(f) for f in features]
     kb = [ProjectionParams(f, use_bias, kernel_init, name=n)(w) for n, f in zip(names, features)]
+    kernels = [k.astype(dtype).reshape(w, s) for (k, _), s in zip(kb, sizes)]
+    biases = [b.astype(dtype).reshape(s) for (_, b), s in zip(kb, sizes)] if use_bias else None
+    x = x.astype(dtype)
     if separate:
-        outs = []
-        for (k, b), s, f in zip(kb, sizes, features):
-            y = x.astype(dtype) @ k.astype(dtype).reshape(w, s)
-            if use_bias:
-                y = y + b.astype(dtype).reshape(s)
-            outs.append(y.reshape(*y.shape[:-1], *f))
-        return tuple(outs)
-    y = x.astype(dtype) @ jnp.concatenate([k.astype(dtype).reshape(w, s) for (k, _), s in zip(kb, sizes)], axis=1)
-    if use_bias:
-        y = y + jnp.concatenate([b.astype(dtype).reshape(s) for (_, b), s in zip(kb, sizes)])
-    parts = jnp.split(y, list(itertools.accumulate(sizes))[:-1], axis=-1)
+        parts = [x @ k for k in kernels]
+        if use_bias:
+            parts = [part + b for part, b in zip(parts, biases)]
+    else:
+        y = x @ jnp.concatenate(kernels, axis=1)
+        if use_bias:
+            y = y + jnp.concatenate(biases)
+        parts = jnp.split(y, list(itertools.accumulate(sizes))[:-1], axis=-1)
     return tuple(part.reshape(*part.shape[:-1], *f) for part, f in zip(parts, features))
 
 
