@@ -154,6 +154,11 @@ BEST_STEP="$BEST_MODEL train.mu_dtype=bfloat16"
 # nearest program since is remat none (the deviceless H200 compile: 248.0 GB a step against
 # 248.7; remat dots_attn, recomputing now, 267.1 GB and 8.3 GiB fewer temporaries; run 40)
 UNROLLED_REMAT=none
+# the kept-copies parts' step (best_unrolled_per_layer_kept and the parts built on it), and the
+# ViT's two options (the README's fastest step is both)
+KEPT_STEP="--remat $UNROLLED_REMAT --batch $B --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28
+  model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept"
+VIT_OPTIONS="model.vision.norm_backward=saved_stats model.vision.qkv_product=separate"
 BEST_LATENCY="$BEST_MODEL model.euler_unroll=true model.dit.scan_unroll=12"
 # SHORT_KEEP_TRACES=1: the best parts keep their traces and compiled HLO (--profile-dir) under
 # $S/traces, each packed as its part ends into $OUT/trace_NAME.tgz, for bench/xprof_summary.py offline
@@ -260,27 +265,18 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
         --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
         model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_and_grads ;;
     best_unrolled_per_layer_kept)  # per-layer state, the bfloat16 copies kept between steps
-      part train_step_best_unrolled_per_layer_kept 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
-        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
+      part train_step_best_unrolled_per_layer_kept 330 "$PY" bench/train_step.py --config "$CONFIG" $KEPT_STEP ;;
     best_unrolled_per_layer_kept_triton)  # that part with XLA's Triton block-level fusions
       # (fortieth session: in the deviceless H200 compile, jax 0.10.2, 2206 of the step's native
       # loop and reduction fusions become Triton fusions; the same 5073 launches and 248.0 GB)
       XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_experimental_enable_fusion_block_level_rewriter=true" \
-        part train_step_best_unrolled_per_layer_kept_triton 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
-        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept ;;
+        part train_step_best_unrolled_per_layer_kept_triton 330 "$PY" bench/train_step.py --config "$CONFIG" $KEPT_STEP ;;
     best_unrolled_per_layer_kept_vit)  # that part with the ViT's LayerNorm VJP and three q/k/v products
       part train_step_best_unrolled_per_layer_kept_vit 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
-        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept \
-        model.vision.norm_backward=saved_stats model.vision.qkv_product=separate ;;
+        $KEPT_STEP $VIT_OPTIONS ;;
     fastest_profiled)  # the README's fastest step (part best_unrolled_per_layer_kept_vit), a 2-step profile
       part train_step_fastest_profiled 330 "$PY" bench/train_step.py --config "$CONFIG" \
-        --remat $UNROLLED_REMAT --batch "$B" --steps 20 --timeout 325 $BEST_STEP model.scan_unroll=28 \
-        model.dit.scan_unroll=12 train.state_layout=per_layer train.cast_params=bf16_kernels_kept \
-        model.vision.norm_backward=saved_stats model.vision.qkv_product=separate --profile-steps 2 \
-        $(trace_args train_step_fastest_profiled) ;;
+        $KEPT_STEP $VIT_OPTIONS --profile-steps 2 $(trace_args train_step_fastest_profiled) ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \
         --iters 30 --param-dtype bfloat16 --profile-calls 3 --json "$S/latency_best_unrolled.json" \
