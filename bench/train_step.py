@@ -197,6 +197,15 @@ def use_optax_adam() -> None:
     training.scale_by_adam_stored_mu = lambda mu_dtype: optax.scale_by_adam(mu_dtype=mu_dtype)
 
 
+def use_whole_leaf_param_norm() -> None:
+    """The A/B of bench/short.sh's part fastest_whole_norm: the step's ``param_norm`` summed
+    over each whole leaf (``training.global_norm``, the program before run 43) in place of
+    ``training.global_norm_by_rows``, for this process."""
+    from mw_jax import training
+
+    training.global_norm_by_rows = training.global_norm
+
+
 def phase(msg: str) -> None:
     """One progress line on stderr (the parent streams it live and names the last one on a timeout)."""
     print(f"{PHASE_TAG}{time.perf_counter() - _T0:7.1f}s {msg}", file=sys.stderr, flush=True)
@@ -222,6 +231,9 @@ def run_child(args) -> dict:
     if cfg.train.mu_dtype != "float32" and os.environ.get("TRAIN_STEP_ADAM") == "optax":
         use_optax_adam()
         result["adam"] = "optax.scale_by_adam"
+    if os.environ.get("TRAIN_STEP_PARAM_NORM") == "whole":
+        use_whole_leaf_param_norm()
+        result["param_norm"] = "whole"
     # TRAIN_STEP_GRADS_BARRIER=off: the unrolled step without its gradients' barrier, the A/B
     # of bench/short.sh's part best_unrolled_nobarrier (training.stacks_unrolled_grads)
     barrier = None
@@ -374,7 +386,8 @@ def print_table(results: list[dict], args) -> None:
           f"mesh {head.get('mesh')}, config {args.config} {' '.join(args.overrides)}, "
           f"global batch {args.batch}, dtype {head.get('dtype')}, params {head.get('params', 0) / 1e6:.1f} M"
           + (f", adam {head['adam']} (TRAIN_STEP_ADAM)" if head.get("adam") else "")
-          + (", no gradient barrier (TRAIN_STEP_GRADS_BARRIER=off)" if head.get("grads_barrier") else ""))
+          + (", no gradient barrier (TRAIN_STEP_GRADS_BARRIER=off)" if head.get("grads_barrier") else "")
+          + (", param_norm by whole leaves (TRAIN_STEP_PARAM_NORM=whole)" if head.get("param_norm") else ""))
     print("versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + f", python {sys.version.split()[0]}")
     if ok:
         r0 = ok[0]

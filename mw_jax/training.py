@@ -249,6 +249,22 @@ def global_norm(tree) -> jax.Array:
     return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
 
 
+def global_norm_by_rows(tree) -> jax.Array:
+    """:func:`global_norm`, each leaf's squares summed along its last axis first.
+
+    The same value to float32 rounding; for the parameter norm, which XLA computes inside each
+    leaf's AdamW update (one fusion that reads the leaf once). XLA splits a whole-leaf sum into
+    rows of a length it factors out of the leaf's size; for the token embedding (151674 x 1536 =
+    17408 x 13383) the rows are odd, which leaves the whole update fusion unvectorised: 3.54 ms a
+    step on an H100 (run 43), ~1.6 TB/s where the other leaves' updates run at ~2.8 TB/s. Summed
+    along the last axis first (rows of 1536, 8960, ...) every update's rows stay aligned; one
+    optimisation barrier over all the row sums keeps XLA from merging the two sums back into one.
+    """
+    squares = [jnp.square(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)]
+    rows = jax.lax.optimization_barrier([jnp.sum(x, axis=-1) if x.ndim >= 2 else jnp.sum(x) for x in squares])
+    return jnp.sqrt(sum(jnp.sum(r) for r in rows))
+
+
 def stacks_unrolled_grads(model_cfg) -> bool:
     """Whether the step's gradients of the scanned towers' stacked weights arrive as slices.
 
@@ -478,7 +494,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             metrics = dict(metrics)
             metrics["loss"] = loss
             metrics["grad_norm"] = global_norm(grads)
-            metrics["param_norm"] = global_norm(state.params)  # the update's input: see the docstring
+            metrics["param_norm"] = global_norm_by_rows(state.params)  # the update's input: see the docstring
             metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
             copies = param_cast.kept_copies(params, copies_mask) if keep_copies else None
             new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,

@@ -233,7 +233,8 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     state = off.init_from_params(params, rng)
     barriers_off = off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier")
     assert barriers_r == barriers_off + 1, (barriers_r, barriers_off)
-    assert barriers_s == 0 and barriers_off > 0, (barriers_s, barriers_off)
+    # the scanned step's one barrier is the parameter norm's (training.global_norm_by_rows)
+    assert barriers_s == 1 and barriers_off > 1, (barriers_s, barriers_off)
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
         assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
     assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)

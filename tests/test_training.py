@@ -7,6 +7,7 @@ import importlib.util
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -86,6 +87,28 @@ def _main_fails(capsys, argv, code=2):
         _train_module().main(argv)
     assert e.value.code == code
     return capsys.readouterr().err
+
+
+def _reduces(fn, tree):
+    """The reduces of fn's compiled program (CPU), as (result type, dimensions)."""
+    text = jax.jit(fn).lower(tree).compile().as_text()
+    return set(re.findall(r"= (f32\[[0-9,]*\])[^ ]* reduce\([^)]*\), dimensions=\{([0-9,]*)\}", text))
+
+
+def test_param_norm_by_rows_sums_each_leaf_along_its_last_axis_first():
+    """training.global_norm_by_rows (the step's param_norm) is global_norm's value, and in the
+    compiled program each leaf of two or more axes is reduced along its last axis on its own
+    (rows the leaf's own, not rows XLA factors out of its size); global_norm's one sum per leaf
+    is what XLA makes of the same two sums without the barrier."""
+    rng = np.random.default_rng(0)
+    tree = {"kernel": jnp.asarray(rng.normal(size=(64, 48)), jnp.float32),
+            "stack": jnp.asarray(rng.normal(size=(3, 4, 7)), jnp.bfloat16),
+            "bias": jnp.asarray(rng.normal(size=(5,)), jnp.float32), "scale": jnp.float32(2.0)}
+    assert float(training.global_norm_by_rows(tree)) == pytest.approx(float(training.global_norm(tree)), rel=1e-6)
+    by_rows = _reduces(training.global_norm_by_rows, tree)
+    assert {("f32[64]", "1"), ("f32[3,4]", "2")} <= by_rows, by_rows
+    whole = _reduces(training.global_norm, tree)
+    assert ("f32[]", "0,1") in whole and ("f32[64]", "1") not in whole, whole
 
 
 def test_refuses_existing_run_dir(tmp_path, capsys):
