@@ -1,0 +1,105 @@
+"""Which of a profiled GPU program's kernels run below the card's memory bandwidth.
+
+Joins a ``jax.profiler`` trace (the device time of each kernel) with the compiled HLO the trace
+ran (the bytes each instruction reads and writes, bench/hlo_traffic.py) and prints, for the
+kernels outside matmuls, attention and convolutions, the rate each achieved and its time over
+what its bytes take at ``--bandwidth``. A fusion far below the rate its neighbours reach is
+worth reading in the HLO: run 43's token-embedding update ran at ~1.6 TB/s, unvectorised, where
+the other updates ran at ~2.8 (training.global_norm_by_rows).
+
+    python bench/fusion_bandwidth.py TRACE_DIR --steps 2 --bandwidth 2.84e12
+
+TRACE_DIR is what bench/train_step.py --profile-steps writes (with compiled.hlo.txt.gz).
+
+A GPU kernel is named after the first instruction that compiled it, and XLA reuses a kernel for
+the instructions of the same fused computation: the bytes of a kernel's calls are its named
+instruction's bytes times its calls (the same shapes; an in-place or sliced operand elsewhere
+would differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import pathlib
+import re
+import sys
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent.parent))
+
+from bench.hlo_traffic import traffic  # noqa: E402
+
+BANDWIDTH_BOUND = ("matmul", "attention", "conv")  # the classes left out: not bandwidth-bound
+
+
+def kernel_rows(events, hlo_text: str, steps: int) -> list[dict]:
+    """One row per kernel name of ``events`` ((start_ns, duration_ns, name, hlo_op) tuples, as
+    bench/xprof_summary.kernel_events gives them) that names an instruction of ``hlo_text``:
+    ``{"kernel", "class", "type", "op_name", "calls", "ms", "bytes"}``, per step."""
+    by_kernel = {r["name"].replace(".", "_"): r for r in traffic(hlo_text)}
+    ns, calls = collections.defaultdict(float), collections.Counter()
+    for _, dur, name, _ in events:
+        ns[name] += dur
+        calls[name] += 1
+    rows = []
+    for name, total in ns.items():
+        r = by_kernel.get(name)
+        if r is None:
+            continue
+        n = calls[name] / steps
+        rows.append({"kernel": name, "class": r["class"], "type": r["type"], "op_name": r["op_name"],
+                     "calls": n, "ms": total / steps / 1e6, "bytes": (r["read"] + r["written"]) * n})
+    return rows
+
+
+def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
+    other = [r for r in rows if r["class"] not in BANDWIDTH_BOUND]
+    ms = sum(r["ms"] for r in other)
+    gb = sum(r["bytes"] for r in other) / 1e9
+    for r in other:
+        r["excess"] = r["ms"] - r["bytes"] / bandwidth * 1e3
+    excess = sum(r["excess"] for r in other)
+    out = [f"kernels outside matmuls, attention and convolutions: {len(other)} names, {ms:.2f} ms a step, "
+           f"{gb:.1f} GB ({gb / ms if ms else 0:.2f} TB/s); over what the bytes take at "
+           f"{bandwidth / 1e12:.2f} TB/s: {excess:.2f} ms", "",
+           f"top {top} by time over the bandwidth",
+           "| kernel | class | type | calls / step | ms / step | GB / step | TB/s | over ms | op_name (tail) |",
+           "|---|---|---|---:|---:|---:|---:|---:|---|"]
+    for r in sorted(other, key=lambda r: -r["excess"])[:top]:
+        rate = r["bytes"] / r["ms"] / 1e9 if r["ms"] else 0.0
+        name = re.sub(r"^jit\([^)]*\)/", "", r["op_name"])
+        out.append(f"| `{r['kernel']}` | {r['class']} | `{r['type'][:40]}` | {r['calls']:.0f} | {r['ms']:.3f} | "
+                   f"{r['bytes'] / 1e9:.3f} | {rate:.2f} | {r['excess']:.3f} | `{name[-70:]}` |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> int:
+    from bench.xprof_summary import kernel_events, newest_xspace, read_hlo
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("trace_dir")
+    p.add_argument("--hlo", help="the compiled module's text (plain or .gz); default: "
+                                 "TRACE_DIR/compiled.hlo.txt.gz")
+    p.add_argument("--steps", type=int, default=1, help="steps inside the trace")
+    p.add_argument("--bandwidth", type=float, required=True,
+                   help="bytes/s to compare with: the card's measured copy rate (the suite's ceilings)")
+    p.add_argument("--top", type=int, default=30)
+    a = p.parse_args(argv)
+    hlo = pathlib.Path(a.hlo) if a.hlo else pathlib.Path(a.trace_dir) / "compiled.hlo.txt.gz"
+    if not hlo.is_file():
+        p.error(f"no compiled HLO at {hlo} (pass --hlo)")
+    try:
+        xspace = newest_xspace(a.trace_dir)
+    except FileNotFoundError as e:
+        p.error(str(e))
+    events, on_device, _ = kernel_events(xspace)
+    if not on_device:
+        p.error(f"{xspace} has no device plane: a GPU trace is needed")
+    print(f"fusion_bandwidth: {xspace}, {a.steps} step(s)")
+    print(format_rows(kernel_rows(events, read_hlo(str(hlo)), a.steps), a.bandwidth, a.top))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
