@@ -257,8 +257,9 @@ def global_norm_by_rows(tree) -> jax.Array:
     rows of a length it factors out of the leaf's size; for the token embedding (151674 x 1536 =
     17408 x 13383) the rows are odd, which leaves the whole update fusion unvectorised: 3.54 ms a
     step on an H100 (run 43), ~1.6 TB/s where the other leaves' updates run at ~2.8 TB/s. Summed
-    along the last axis first (rows of 1536, 8960, ...) every update's rows stay aligned; one
-    optimisation barrier over all the row sums keeps XLA from merging the two sums back into one.
+    along the last axis first (rows of 1536, 8960, ...) every update's rows stay aligned (the
+    embedding's update 1.93 ms, 2.9 TB/s, in the same run); one optimisation barrier over all the
+    row sums keeps XLA from merging the two sums back into one.
     """
     squares = [jnp.square(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)]
     rows = jax.lax.optimization_barrier([jnp.sum(x, axis=-1) if x.ndim >= 2 else jnp.sum(x) for x in squares])
