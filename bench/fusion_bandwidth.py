@@ -5,7 +5,7 @@ ran (the bytes each instruction reads and writes, bench/hlo_traffic.py) and prin
 kernels outside matmuls, attention and convolutions, the rate each achieved and its time over
 what its bytes take at ``--bandwidth``. A fusion far below the rate its neighbours reach is
 worth reading in the HLO: run 43's token-embedding update ran at ~1.6 TB/s, unvectorised, where
-the other updates ran at ~2.8 (training.global_norm_by_rows).
+the other updates ran at ~2.8 (training.global_sum_of_squares).
 
     python bench/fusion_bandwidth.py TRACE_DIR --steps 2 --bandwidth 2.84e12
 

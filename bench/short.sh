@@ -114,9 +114,10 @@
 #      2-step profile after its timed steps (where its device time goes, by kernel class and
 #      kernel; SHORT_KEEP_TRACES=1 keeps the trace). Not in the default parts
 #      fastest_whole_norm (the forty-third session): part best_unrolled_per_layer_kept_vit with
-#      the step's param_norm summed over whole leaves (TRAIN_STEP_PARAM_NORM=whole), the program
-#      before training.global_norm_by_rows: run 43's profile had the token embedding's AdamW
-#      fusion unvectorised (its norm's rows 13383 long), 3.54 ms a step on an H100.
+#      the step's norms each one sum over every leaf (TRAIN_STEP_NORMS=whole), the program
+#      before training.global_sum_of_squares: run 43's profile had the token embedding's AdamW
+#      fusion unvectorised (its norm's rows 13383 long), 3.54 ms a step on an H100, and ~970
+#      launches a step that end each leaf's sum.
 #      SHORT_PARTS="fastest_whole_norm fastest_profiled" is the A/B. Not in the default parts
 #   0h. best_latency_unrolled: part best_latency with the towers unrolled too (model.scan_unroll=28)
 #      at XLA's default autotuning (unrolled_all sets level 0): the deviceless compile has none of
@@ -282,9 +283,9 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
     fastest_profiled)  # the README's fastest step (part best_unrolled_per_layer_kept_vit), a 2-step profile
       part train_step_fastest_profiled 330 "$PY" bench/train_step.py --config "$CONFIG" \
         $KEPT_STEP $VIT_OPTIONS --profile-steps 2 $(trace_args train_step_fastest_profiled) ;;
-    fastest_whole_norm)  # part best_unrolled_per_layer_kept_vit, param_norm by whole leaves: the A/B
-      # of training.global_norm_by_rows (run 43: the embedding's update unvectorised, 3.54 ms)
-      TRAIN_STEP_PARAM_NORM=whole part train_step_fastest_whole_norm 330 "$PY" bench/train_step.py \
+    fastest_whole_norm)  # part best_unrolled_per_layer_kept_vit, the norms by whole leaves: the A/B
+      # of training.global_sum_of_squares (run 43: the embedding's update unvectorised, 3.54 ms)
+      TRAIN_STEP_NORMS=whole part train_step_fastest_whole_norm 330 "$PY" bench/train_step.py \
         --config "$CONFIG" $KEPT_STEP $VIT_OPTIONS ;;
     best_latency_unrolled)  # part best_latency with the towers unrolled too, default autotuning
       part latency_best_unrolled 300 "$PY" bench/policy_latency.py --config "$CONFIG" --batch "${SHORT_LAT_BATCH:-1,25}" \

@@ -197,13 +197,20 @@ def use_optax_adam() -> None:
     training.scale_by_adam_stored_mu = lambda mu_dtype: optax.scale_by_adam(mu_dtype=mu_dtype)
 
 
-def use_whole_leaf_param_norm() -> None:
-    """The A/B of bench/short.sh's part fastest_whole_norm: the step's ``param_norm`` summed
-    over each whole leaf (``training.global_norm``, the program before run 43) in place of
-    ``training.global_norm_by_rows``, for this process."""
+def use_whole_leaf_norms() -> None:
+    """The A/B of bench/short.sh's part fastest_whole_norm: the step's norms (``grad_norm``, the
+    clip's and ``param_norm``) each one sum over every leaf, as before run 43
+    (``optax.clip_by_global_norm`` and a whole-leaf ``training.global_norm``), in place of
+    ``training.global_sum_of_squares``'s two passes, for this process."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
     from mw_jax import training
 
-    training.global_norm_by_rows = training.global_norm
+    training.global_norm = lambda tree: jnp.sqrt(sum(
+        jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+    training.clip_by_global_norm = optax.clip_by_global_norm
 
 
 def phase(msg: str) -> None:
@@ -231,9 +238,9 @@ def run_child(args) -> dict:
     if cfg.train.mu_dtype != "float32" and os.environ.get("TRAIN_STEP_ADAM") == "optax":
         use_optax_adam()
         result["adam"] = "optax.scale_by_adam"
-    if os.environ.get("TRAIN_STEP_PARAM_NORM") == "whole":
-        use_whole_leaf_param_norm()
-        result["param_norm"] = "whole"
+    if os.environ.get("TRAIN_STEP_NORMS") == "whole":
+        use_whole_leaf_norms()
+        result["norms"] = "whole"
     # TRAIN_STEP_GRADS_BARRIER=off: the unrolled step without its gradients' barrier, the A/B
     # of bench/short.sh's part best_unrolled_nobarrier (training.stacks_unrolled_grads)
     barrier = None
@@ -387,7 +394,7 @@ def print_table(results: list[dict], args) -> None:
           f"global batch {args.batch}, dtype {head.get('dtype')}, params {head.get('params', 0) / 1e6:.1f} M"
           + (f", adam {head['adam']} (TRAIN_STEP_ADAM)" if head.get("adam") else "")
           + (", no gradient barrier (TRAIN_STEP_GRADS_BARRIER=off)" if head.get("grads_barrier") else "")
-          + (", param_norm by whole leaves (TRAIN_STEP_PARAM_NORM=whole)" if head.get("param_norm") else ""))
+          + (", the norms by whole leaves (TRAIN_STEP_NORMS=whole)" if head.get("norms") else ""))
     print("versions: " + ", ".join(f"{k} {v}" for k, v in versions().items()) + f", python {sys.version.split()[0]}")
     if ok:
         r0 = ok[0]

@@ -156,6 +156,8 @@ def decay_mask(params) -> Any:
 def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """(clip_by_global_norm(grad_clip) -> adamw(schedule, weight_decay), schedule).
 
+    The clip is :func:`clip_by_global_norm`, optax's with this module's norm.
+
     Weight decay applies to :func:`decay_mask`'s leaves. ``train.mu_dtype`` "float32" is
     ``optax.adamw`` (the first moment in the parameters' float32). "bfloat16" stores the first
     moment in bfloat16 and is optax.adamw's chain with
@@ -166,7 +168,7 @@ def make_optimizer(train_cfg) -> tuple[optax.GradientTransformation, optax.Sched
     check_train_options(train_cfg)
     parts = []
     if train_cfg.grad_clip and train_cfg.grad_clip > 0:
-        parts.append(optax.clip_by_global_norm(train_cfg.grad_clip))
+        parts.append(clip_by_global_norm(train_cfg.grad_clip))
     if train_cfg.mu_dtype == "float32":
         parts.append(optax.adamw(schedule, weight_decay=train_cfg.weight_decay, mask=decay_mask))
     else:  # optax.adamw's chain, as nested, so checkpoints and sharding rules see one state tree
@@ -244,26 +246,53 @@ def _as_float32(tree):
     )
 
 
-def global_norm(tree) -> jax.Array:
-    """sqrt of the sum of squares of all leaves, in float32."""
-    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+def global_sum_of_squares(tree) -> jax.Array:
+    """The sum of the squares of all leaves, in float32, in two passes: each leaf's squares
+    summed along its last axis (a leaf of fewer axes whole), then all those sums at once.
 
-
-def global_norm_by_rows(tree) -> jax.Array:
-    """:func:`global_norm`, each leaf's squares summed along its last axis first.
-
-    The same value to float32 rounding; for the parameter norm, which XLA computes inside each
-    leaf's AdamW update (one fusion that reads the leaf once). XLA splits a whole-leaf sum into
-    rows of a length it factors out of the leaf's size; for the token embedding (151674 x 1536 =
-    17408 x 13383) the rows are odd, which leaves the whole update fusion unvectorised: 3.54 ms a
-    step on an H100 (run 43), ~1.6 TB/s where the other leaves' updates run at ~2.8 TB/s. Summed
-    along the last axis first (rows of 1536, 8960, ...) every update's rows stay aligned (the
-    embedding's update 1.93 ms, 2.9 TB/s, in the same run); one optimisation barrier over all the
-    row sums keeps XLA from merging the two sums back into one.
+    For the train step's norms: XLA computes the first pass of each parameter inside that leaf's
+    AdamW update and of each gradient in one read of it. Left to itself, XLA splits each leaf's
+    sum into rows of a length it factors out of the leaf's size and ends each leaf's sum with a
+    kernel of its own:
+    - for the token embedding (151674 x 1536 = 17408 x 13383) those rows are odd, which left the
+      whole update fusion unvectorised: 3.54 ms a step on an H100 (run 43), ~1.6 TB/s where the
+      other leaves' updates ran at ~2.8; summed along the last axis (1536) it took 1.93 ms;
+    - the per-leaf ends were ~970 launches of ~1.5 us a step (1.45 ms, run 43), one where the
+      leaves' sums are concatenated.
+    Optimisation barriers keep XLA from merging the two passes back into one sum, and from
+    splitting the sum of the concatenate back into one per leaf.
     """
-    squares = [jnp.square(x.astype(jnp.float32)) for x in jax.tree_util.tree_leaves(tree)]
-    rows = jax.lax.optimization_barrier([jnp.sum(x, axis=-1) if x.ndim >= 2 else jnp.sum(x) for x in squares])
-    return jnp.sqrt(sum(jnp.sum(r) for r in rows))
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        return jnp.zeros((), jnp.float32)
+    squares = [jnp.square(x.astype(jnp.float32)) for x in leaves]
+    rows = jax.lax.optimization_barrier([jnp.sum(x, axis=-1) if x.ndim >= 2 else x for x in squares])
+    every_row = jax.lax.optimization_barrier(jnp.concatenate([r.reshape(-1) for r in rows]))
+    return jnp.sum(every_row)
+
+
+def global_norm(tree) -> jax.Array:
+    """sqrt of :func:`global_sum_of_squares`: the gradients' and the parameters' norm."""
+    return jnp.sqrt(global_sum_of_squares(tree))
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """``optax.clip_by_global_norm`` with the norm of :func:`global_sum_of_squares`: the same
+    (empty) state and the same arithmetic on the updates; the norm summed in another order. The
+    step's ``grad_norm`` metric is the same computation, which XLA then does once."""
+
+    def update_fn(updates, state, params=None):
+        del params
+        squared = global_sum_of_squares(updates)
+        trigger = jnp.sqrt(squared) < max_norm
+        norm = jnp.sqrt(jnp.where(trigger, 1.0, squared))  # masked before the division, as optax
+
+        def clip(t):
+            return jax.lax.select(trigger, t, (t / norm.astype(t.dtype)) * max_norm)
+
+        return jax.tree_util.tree_map(clip, updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update_fn)
 
 
 def stacks_unrolled_grads(model_cfg) -> bool:
@@ -495,7 +524,7 @@ def make_train_step(policy, cfg: Config, mesh: Mesh, rules: shd.Rules | None = N
             metrics = dict(metrics)
             metrics["loss"] = loss
             metrics["grad_norm"] = global_norm(grads)
-            metrics["param_norm"] = global_norm_by_rows(state.params)  # the update's input: see the docstring
+            metrics["param_norm"] = global_norm(state.params)  # the update's input: see the docstring
             metrics["lr"] = jnp.asarray(schedule(state.step), jnp.float32)
             copies = param_cast.kept_copies(params, copies_mask) if keep_copies else None
             new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state,

@@ -20,7 +20,7 @@ def _stub(tmp_path):
                     f'echo "$*	XLA_FLAGS=${{XLA_FLAGS:-}}" >> "{log}"\n'
                     f'echo "TRAIN_STEP_ADAM=${{TRAIN_STEP_ADAM:-}}" >> "{tmp_path / "env.log"}"\n'
                     f'echo "TRAIN_STEP_GRADS_BARRIER=${{TRAIN_STEP_GRADS_BARRIER:-}}" >> "{tmp_path / "barrier.log"}"\n'
-                    f'echo "TRAIN_STEP_PARAM_NORM=${{TRAIN_STEP_PARAM_NORM:-}}" >> "{tmp_path / "norm.log"}"\n'
+                    f'echo "TRAIN_STEP_NORMS=${{TRAIN_STEP_NORMS:-}}" >> "{tmp_path / "norm.log"}"\n'
                     # a train_step.py result for the summary, where a test gives one
                     f'if [ "$1" = bench/train_step.py ] && [ -n "${{STUB_TRAIN_RESULT:-}}" ]; then cat "$STUB_TRAIN_RESULT"; fi\n'
                     # a peer_torch.py report, written where its --json names, where a test gives one
@@ -195,14 +195,14 @@ def test_short_vit_part_is_the_kept_part_with_the_vits_norm_vjp_and_three_produc
     assert calls[1][len(calls[0]):] == ["model.vision.norm_backward=saved_stats", "model.vision.qkv_product=separate"]
 
 
-def test_short_fastest_whole_norm_is_the_fastest_step_with_the_whole_leaf_param_norm(tmp_path):
+def test_short_fastest_whole_norm_is_the_fastest_step_with_whole_leaf_norms(tmp_path):
     _, scripts = _run("short.sh", tmp_path,
                       SHORT_PARTS="best_unrolled_per_layer_kept_vit fastest_whole_norm")
     assert scripts == ["bench/train_step.py"] * 2
     calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
     assert calls[1] == calls[0]
     assert (tmp_path / "norm.log").read_text().splitlines() == [
-        "TRAIN_STEP_PARAM_NORM=", "TRAIN_STEP_PARAM_NORM=whole"]
+        "TRAIN_STEP_NORMS=", "TRAIN_STEP_NORMS=whole"]
 
 
 def test_short_options_tests_runs_the_gpu_only_test_files_into_its_own_log(tmp_path):

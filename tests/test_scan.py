@@ -15,6 +15,7 @@ from adam_gradients import assert_same_gradients, first_moment  # noqa: E402
 from random_params import random_params  # noqa: E402
 
 FAST_CPU_COMPILE = {"xla_backend_optimization_level": 0}
+NORM_BARRIERS = 6  # the train step's three norms (training.global_sum_of_squares), two barriers each
 RULES = shd.fsdp_rules(min_size=256)
 
 
@@ -233,8 +234,9 @@ def test_unrolled_scans_train_the_same_step_with_no_layer_loop():
     state = off.init_from_params(params, rng)
     barriers_off = off.step.lower(state, off.shard(batch)).as_text().count("stablehlo.optimization_barrier")
     assert barriers_r == barriers_off + 1, (barriers_r, barriers_off)
-    # the scanned step's one barrier is the parameter norm's (training.global_norm_by_rows)
-    assert barriers_s == 1 and barriers_off > 1, (barriers_s, barriers_off)
+    # the scanned step's barriers are its norms': grad_norm, the clip's and param_norm, two each
+    # (training.global_sum_of_squares; XLA computes the gradients' once)
+    assert barriers_s == NORM_BARRIERS and barriers_off > NORM_BARRIERS, (barriers_s, barriers_off)
     for k in ("loss", "act_loss", "motion_loss", "grad_norm"):
         assert abs(met_s[k] - met_r[k]) <= 1e-5 * max(1.0, abs(met_s[k])), k
     assert jax.tree_util.tree_structure(params_s) == jax.tree_util.tree_structure(params_r)

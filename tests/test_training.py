@@ -16,6 +16,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from mw_jax import checkpoint as ck
@@ -92,23 +93,48 @@ def _main_fails(capsys, argv, code=2):
 def _reduces(fn, tree):
     """The reduces of fn's compiled program (CPU), as (result type, dimensions)."""
     text = jax.jit(fn).lower(tree).compile().as_text()
-    return set(re.findall(r"= (f32\[[0-9,]*\])[^ ]* reduce\([^)]*\), dimensions=\{([0-9,]*)\}", text))
+    return re.findall(r"= (f32\[[0-9,]*\])[^ ]* reduce\([^)]*\), dimensions=\{([0-9,]*)\}", text)
 
 
-def test_param_norm_by_rows_sums_each_leaf_along_its_last_axis_first():
-    """training.global_norm_by_rows (the step's param_norm) is global_norm's value, and in the
-    compiled program each leaf of two or more axes is reduced along its last axis on its own
-    (rows the leaf's own, not rows XLA factors out of its size); global_norm's one sum per leaf
-    is what XLA makes of the same two sums without the barrier."""
+def _whole_leaf_norm(tree):  # one sum over each leaf, then their sum
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree_util.tree_leaves(tree)))
+
+
+def test_global_norm_sums_each_leaf_along_its_last_axis_then_all_at_once():
+    """training.global_norm (the step's grad_norm, its clip's norm and param_norm) is the norm,
+    and in the compiled program each leaf of two or more axes is reduced along its last axis
+    (rows the leaf's own, not rows XLA factors out of its size) and there is one scalar sum in
+    all: what XLA makes of the same sums without the barriers is one sum per leaf."""
     rng = np.random.default_rng(0)
     tree = {"kernel": jnp.asarray(rng.normal(size=(64, 48)), jnp.float32),
             "stack": jnp.asarray(rng.normal(size=(3, 4, 7)), jnp.bfloat16),
             "bias": jnp.asarray(rng.normal(size=(5,)), jnp.float32), "scale": jnp.float32(2.0)}
-    assert float(training.global_norm_by_rows(tree)) == pytest.approx(float(training.global_norm(tree)), rel=1e-6)
-    by_rows = _reduces(training.global_norm_by_rows, tree)
-    assert {("f32[64]", "1"), ("f32[3,4]", "2")} <= by_rows, by_rows
-    whole = _reduces(training.global_norm, tree)
+    expected = np.sqrt(sum(np.sum(np.square(np.asarray(x, np.float64))) for x in jax.tree_util.tree_leaves(tree)))
+    assert float(training.global_norm(tree)) == pytest.approx(expected, rel=1e-6)
+    assert float(training.global_norm({})) == 0.0
+    two_pass = _reduces(training.global_norm, tree)
+    assert {("f32[64]", "1"), ("f32[3,4]", "2")} <= set(two_pass), two_pass
+    assert [r for r in two_pass if r[0] == "f32[]"] == [("f32[]", "0")], two_pass  # of the concatenate
+    whole = _reduces(_whole_leaf_norm, tree)
     assert ("f32[]", "0,1") in whole and ("f32[64]", "1") not in whole, whole
+    assert len([r for r in whole if r[0] == "f32[]"]) == 3, whole  # one a leaf with an axis
+
+
+def test_clip_by_global_norm_is_optaxs_with_the_same_state():
+    rng = np.random.default_rng(1)
+    grads = {"w": jnp.asarray(rng.normal(size=(16, 8)), jnp.float32), "b": jnp.asarray(rng.normal(size=(8,)))}
+    for max_norm in (0.5, 100.0):  # clipped, and left as it is
+        ours, ref = training.clip_by_global_norm(max_norm), optax.clip_by_global_norm(max_norm)
+        s_ours, s_ref = ours.init(grads), ref.init(grads)
+        assert jax.tree_util.tree_structure(s_ours) == jax.tree_util.tree_structure(s_ref)
+        u_ours, _ = jax.jit(ours.update)(grads, s_ours)
+        u_ref, _ = jax.jit(ref.update)(grads, s_ref)
+        for a, b in zip(jax.tree_util.tree_leaves(u_ours), jax.tree_util.tree_leaves(u_ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-6)
+        clipped = max_norm < float(training.global_norm(grads))
+        assert clipped == (max_norm == 0.5)
+        if clipped:
+            assert float(training.global_norm(u_ours)) == pytest.approx(max_norm, rel=1e-6)
 
 
 def test_refuses_existing_run_dir(tmp_path, capsys):
