@@ -257,8 +257,8 @@ def global_sum_of_squares(tree) -> jax.Array:
     - for the token embedding (151674 x 1536 = 17408 x 13383) those rows are odd, which left the
       whole update fusion unvectorised: 3.54 ms a step on an H100 (run 43), ~1.6 TB/s where the
       other leaves' updates ran at ~2.8; summed along the last axis (1536) it took 1.93 ms;
-    - the per-leaf ends were ~970 launches of ~1.5 us a step (1.45 ms, run 43), one where the
-      leaves' sums are concatenated.
+    - the per-leaf ends were ~970 launches of ~1.5 us a step (1.45 ms, run 43); the sum of the
+      concatenated row sums is 6 sums and 10 concatenates (0.06 ms, run 43's call 4).
     Optimisation barriers keep XLA from merging the two passes back into one sum, and from
     splitting the sum of the concatenate back into one per leaf.
     """
