@@ -53,6 +53,14 @@ def kernel_rows(events, hlo_text: str, steps: int) -> list[dict]:
     return rows
 
 
+def op_group(op_name: str) -> str:
+    """What a kernel does, for grouping: its op_name's last three scopes with the layer and
+    stack indices dropped ("layers/mlp/fc1/reduce_sum" -> "mlp/fc1/reduce_sum")."""
+    parts = [p for p in re.sub(r"^jit\([^)]*\)/", "", op_name).split("/") if p]
+    parts = [p for p in parts if p not in ("layers", "blocks", "eval_jaxpr") and not re.fullmatch(r"\w+_\d+", p)]
+    return "/".join(parts[-3:]) or "(no op_name)"
+
+
 def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
     other = [r for r in rows if r["class"] not in BANDWIDTH_BOUND]
     ms = sum(r["ms"] for r in other)
@@ -71,6 +79,17 @@ def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
         name = re.sub(r"^jit\([^)]*\)/", "", r["op_name"])
         out.append(f"| `{r['kernel']}` | {r['class']} | `{r['type'][:40]}` | {r['calls']:.0f} | {r['ms']:.3f} | "
                    f"{r['bytes'] / 1e9:.3f} | {rate:.2f} | {r['excess']:.3f} | `{name[-70:]}` |")
+    groups = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
+    for r in other:
+        g = groups[op_group(r["op_name"])]
+        g[0] += r["calls"]
+        g[1] += r["ms"]
+        g[2] += r["bytes"]
+        g[3] += r["excess"]
+    out += ["", f"top {top} groups (the op_name's last scopes) by time over the bandwidth",
+            "| op group | calls / step | ms / step | GB / step | TB/s | over ms |", "|---|---:|---:|---:|---:|---:|"]
+    for name, (n, ms_, b, ex) in sorted(groups.items(), key=lambda kv: -kv[1][3])[:top]:
+        out.append(f"| `{name}` | {n:.0f} | {ms_:.3f} | {b / 1e9:.3f} | {b / ms_ / 1e9 if ms_ else 0:.2f} | {ex:.3f} |")
     return "\n".join(out)
 
 

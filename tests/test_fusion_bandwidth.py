@@ -46,3 +46,17 @@ def test_refusals_name_what_is_missing(tmp_path, capsys):
     with pytest.raises(SystemExit):
         fb.main([str(tmp_path), "--bandwidth", "3e12"])
     assert "xplane.pb" in capsys.readouterr().err
+
+
+def test_kernels_are_grouped_by_what_their_op_names_say_they_do():
+    assert fb.op_group("jit(step_fn)/transpose(jvp(MotionWeave.encode))/vlm/vision/eval_jaxpr/layers/"
+                       "layers/mlp/fc1/reduce_sum") == "mlp/fc1/reduce_sum"
+    assert fb.op_group("jit(step_fn)/vlm/decoder/layers_3/mlp/mul") == "decoder/mlp/mul"  # per-layer names
+    assert fb.op_group("jit(step_fn)/convert_element_type") == "convert_element_type"
+    assert fb.op_group("") == "(no op_name)"
+    events = [(0.0, 1e6, "fusion-start", "")] * 4 + [(0.0, 1e6, "fusion-start_1", "")] * 4
+    rows = fb.kernel_rows(events, HLO, steps=1)
+    text = fb.format_rows(rows, bandwidth=262148 / 1e-3, top=5)
+    # the probe's two async memcpys are one group: 8 calls, 8 ms, none of it over the rate
+    group_rows = text.split("groups (the op_name's last scopes)")[1].splitlines()[3:]
+    assert len(group_rows) == 1 and "| 8 | 8.000 |" in group_rows[0] and group_rows[0].endswith("| 0.000 |")
