@@ -301,7 +301,8 @@ for name in ("train_step", "train_step_cudnn", "quick_step"):
                 b2b = r["step_s_pipelined"]
                 add("train step", "jax", label + ", back to back", r["batch"], dtype,
                     1e3 * b2b, None, r["batch"] / b2b, tflop * r["batch"] / b2b / 1e12, peak_gib, r["compile_s"],
-                    f"mean of the steps dispatched back to back; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms")
+                    f"mean of the steps dispatched back to back; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms"
+                    + (f"; repeated {1e3 * r['step_s_pipelined_repeat']:.2f} ms" if r.get("step_s_pipelined_repeat") else ""))
             pr = r.get("profile") or {}
             if "busy_ms" in pr:  # --profile-steps: where the device time went (bench/xprof_summary.py)
                 tot = pr["kernel_sum_ms"] or 1.0

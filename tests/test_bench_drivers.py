@@ -305,8 +305,9 @@ def test_train_step_keeps_a_timing_its_child_printed_before_the_timeout(monkeypa
     assert len(kept) == 1 and kept[0]["step_s"] == PARTIAL_STEP["step_s"]
     assert kept[0]["cut"] == "timeout after 150 s, at: 146.9s measuring the matmul ceiling"
     row = next(ln for ln in out.splitlines() if ln.startswith("dots_attn"))
-    # step ms, back to back ms and dispatch ms (not measured before the cut), samples/s; no MFU
-    assert row.split()[1:5] == ["189.8", "-", "-", "84.29"] and row.split()[6] == "-"
+    # step ms, back to back ms, its repeat and dispatch ms (not measured before the cut),
+    # samples/s; no MFU
+    assert row.split()[1:6] == ["189.8", "-", "-", "-", "84.29"] and row.split()[7] == "-"
     assert "matmul not measured (cut)" in out and "cut after its timing" in out
 
 
@@ -325,14 +326,15 @@ def test_suite_summary_puts_the_back_to_back_rate_beside_the_synchronised_one(tm
     import json
 
     result = tmp_path / "result.txt"
-    step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1801, "dispatch_s": 0.0093}
+    step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1801, "dispatch_s": 0.0093,
+            "step_s_pipelined_repeat": 0.1795}
     result.write_text("BENCH_RESULT " + json.dumps(step) + "\n")
     out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
                   SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
     rows = [ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln]
     assert len(rows) == 2 and "| 189.80 |" in rows[0]
     assert "back to back" in rows[1] and "| 180.10 |" in rows[1] and "| 88.84 |" in rows[1]  # 16 / 0.1801
-    assert "one step's dispatch 9.3 ms" in rows[1]
+    assert "one step's dispatch 9.3 ms; repeated 179.50 ms" in rows[1]  # the first pass is the figure
 
 
 def test_back_to_back_timing_runs_every_step_and_returns_the_last_state():
