@@ -53,20 +53,23 @@ def kernel_rows(events, hlo_text: str, steps: int) -> list[dict]:
     return rows
 
 
+def _without_jit(op_name: str) -> str:
+    return re.sub(r"^jit\([^)]*\)/", "", op_name)
+
+
 def op_group(op_name: str) -> str:
     """What a kernel does, for grouping: its op_name's last three scopes with the layer and
     stack indices dropped ("layers/mlp/fc1/reduce_sum" -> "mlp/fc1/reduce_sum")."""
-    parts = [p for p in re.sub(r"^jit\([^)]*\)/", "", op_name).split("/") if p]
+    parts = [p for p in _without_jit(op_name).split("/") if p]
     parts = [p for p in parts if p not in ("layers", "blocks", "eval_jaxpr") and not re.fullmatch(r"\w+_\d+", p)]
     return "/".join(parts[-3:]) or "(no op_name)"
 
 
 def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
-    other = [r for r in rows if r["class"] not in BANDWIDTH_BOUND]
+    other = [{**r, "excess": r["ms"] - r["bytes"] / bandwidth * 1e3}
+             for r in rows if r["class"] not in BANDWIDTH_BOUND]
     ms = sum(r["ms"] for r in other)
     gb = sum(r["bytes"] for r in other) / 1e9
-    for r in other:
-        r["excess"] = r["ms"] - r["bytes"] / bandwidth * 1e3
     excess = sum(r["excess"] for r in other)
     out = [f"kernels outside matmuls, attention and convolutions: {len(other)} names, {ms:.2f} ms a step, "
            f"{gb:.1f} GB ({gb / ms if ms else 0:.2f} TB/s); over what the bytes take at "
@@ -76,7 +79,7 @@ def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
            "|---|---|---|---:|---:|---:|---:|---:|---|"]
     for r in sorted(other, key=lambda r: -r["excess"])[:top]:
         rate = r["bytes"] / r["ms"] / 1e9 if r["ms"] else 0.0
-        name = re.sub(r"^jit\([^)]*\)/", "", r["op_name"])
+        name = _without_jit(r["op_name"])
         out.append(f"| `{r['kernel']}` | {r['class']} | `{r['type'][:40]}` | {r['calls']:.0f} | {r['ms']:.3f} | "
                    f"{r['bytes'] / 1e9:.3f} | {rate:.2f} | {r['excess']:.3f} | `{name[-70:]}` |")
     groups = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
@@ -94,18 +97,17 @@ def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
 
 
 def main(argv=None) -> int:
-    from bench.xprof_summary import kernel_events, newest_xspace, read_hlo
+    from bench.xprof_summary import HLO_FILE, kernel_events, newest_xspace, read_hlo
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("trace_dir")
-    p.add_argument("--hlo", help="the compiled module's text (plain or .gz); default: "
-                                 "TRACE_DIR/compiled.hlo.txt.gz")
+    p.add_argument("--hlo", help=f"the compiled module's text (plain or .gz); default: TRACE_DIR/{HLO_FILE}")
     p.add_argument("--steps", type=int, default=1, help="steps inside the trace")
     p.add_argument("--bandwidth", type=float, required=True,
                    help="bytes/s to compare with: the card's measured copy rate (the suite's ceilings)")
     p.add_argument("--top", type=int, default=30)
     a = p.parse_args(argv)
-    hlo = pathlib.Path(a.hlo) if a.hlo else pathlib.Path(a.trace_dir) / "compiled.hlo.txt.gz"
+    hlo = pathlib.Path(a.hlo) if a.hlo else pathlib.Path(a.trace_dir) / HLO_FILE
     if not hlo.is_file():
         p.error(f"no compiled HLO at {hlo} (pass --hlo)")
     try:
