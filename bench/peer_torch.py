@@ -28,9 +28,10 @@ Training step (global batch on one device): bf16 autocast, AdamW (lr 1e-5, wd 0,
 on CUDA), grad-norm clip 1.0, activation checkpointing in the vision and decoder layers
 (transformers) and in every DiT block (torch.utils.checkpoint, non-reentrant); loss =
 flow matching (tau in {1..100}/100) + 0.05 * motion KL. Median step time over ``--steps``
-after 3 warm-up steps, each step synchronised, then ``--steps`` more back to back with one
-synchronisation at the end ("back to back ms", their mean, as bench/train_step.py's column of
-that name); model FLOPs from bench/flops.py (the same
+after 3 warm-up steps, each step synchronised, then three windows of ``--steps`` more back to
+back, one synchronisation at the end of each (``--back-to-back-windows``; "back to back ms", the
+median of the windows' means, as bench/train_step.py's column of that name; one window until
+run 44); model FLOPs from bench/flops.py (the same
 formula as the mw_jax side); its own MFU column divides by the card's vendor bf16 peak, where
 bench/train_step.py's divides by the matmul it measures (bench/suite.sh prints both against
 both). ``--compile`` adds a ``torch.compile`` variant of the loss function (forward + AOT
@@ -72,6 +73,7 @@ from bench.flops import (decoder_tokens, inference_flops_per_sample, peak_for,  
                          train_flops_per_sample, vision_tokens)
 from mw_jax.config import Config, ModelConfig, load_config  # noqa: E402
 
+BACK_TO_BACK_WINDOWS = 3  # "back to back ms" is the median of this many windows of --steps steps
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -641,19 +643,23 @@ def bench_train(cfg, device, args, report, compiled: bool):
         _sync(device)
         times.append(time.perf_counter() - t)
     # back to back: as bench/train_step.py's "back to back" (one synchronisation after all the
-    # steps), so the host's launches of a step overlap the device's work on the one before
-    t = time.perf_counter()
-    for _ in range(args.steps):
-        loss = step()
-    _sync(device)
-    back_to_back = (time.perf_counter() - t) / args.steps
+    # steps of a window), so the host's launches of a step overlap the device's work on the one
+    # before; the median of --back-to-back-windows windows' means
+    windows = []
+    for _ in range(max(1, args.back_to_back_windows)):
+        t = time.perf_counter()
+        for _ in range(args.steps):
+            loss = step()
+        _sync(device)
+        windows.append((time.perf_counter() - t) / args.steps)
+    back_to_back = statistics.median(windows)
     med = statistics.median(times)
     flops = train_flops_per_sample(cfg)
     peak, _ = peak_for(device_name(device))
     row = {"part": "train", "impl": "torch", "variant": variant, "batch": B,
            "seq_len": decoder_tokens(cfg), "vision_tokens": vision_tokens(cfg), "dtype": f"{args.dtype} autocast, fp32 master",
            "step_ms": 1e3 * med, "p90_ms": 1e3 * _pct(times, 0.9), "samples_per_s": B / med,
-           "back_to_back_ms": 1e3 * back_to_back,
+           "back_to_back_ms": 1e3 * back_to_back, "back_to_back_windows_ms": [1e3 * w for w in windows],
            "train_gflop_per_sample": flops / 1e9, "model_tflops": flops * B / med / 1e12,
            "mfu_pct": (100 * flops * B / med / 1e12 / peak) if peak else None,
            "peak_mem_gib": (torch.cuda.max_memory_allocated(device) / 2 ** 30) if device.type == "cuda" else None,
@@ -818,6 +824,8 @@ def main(argv=None):
                     help="comma list: stepwise (the whole DiT velocity every step, the default) and/or "
                          "hoisted (the DiT conditioned once for all steps, as mw_jax's sampler)")
     ap.add_argument("--steps", type=int, default=20, help="timed training steps")
+    ap.add_argument("--back-to-back-windows", type=int, default=BACK_TO_BACK_WINDOWS,
+                    help="windows of --steps back-to-back steps; 'back to back ms' is their median")
     ap.add_argument("--iters", type=int, default=30, help="timed latency calls")
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--num-steps", type=int, default=10, help="Euler steps at inference")

@@ -157,8 +157,10 @@ else
   run_part quick_step 210 "$(res peer_train jax_latency peer_latency masks)" "$PY" bench/quick_step.py --remat "$REMAT1" --batch "$SUITE_BATCH" --config "$CONFIG"
 fi
 
+# one back-to-back window for the eager peer (~0.5 s a step on an H100): two more would take
+# ~22 s from the compiled peer's compile budget, and the 1.5x target is against the compiled one
 run_part peer_train 100 "$(res jax_latency peer_latency masks)" "$PY" bench/peer_torch.py --config "$CONFIG" --mode train --batch "$SUITE_BATCH" \
-  --steps "$STEPS" --json "$OUTDIR/peer_train.json"
+  --steps "$STEPS" --back-to-back-windows 1 --json "$OUTDIR/peer_train.json"
 
 run_part jax_latency "${SUITE_JAX_LAT_CAP:-150}" "$(res peer_latency masks)" "$PY" bench/policy_latency.py --config "$CONFIG" --batch "$LAT_BATCH" --iters "$ITERS" \
   --param-dtype "${SUITE_LAT_PARAM_DTYPES:-bfloat16}" --sampler "$JAX_SAMPLERS" --json "$OUTDIR/jax_latency.json" \
@@ -231,6 +233,15 @@ def st(name):
     return f"{s} {dt}s" + (f" ({note})" if note else "")
 def f(x, fmt=".1f"):
     return "-" if x is None else format(x, fmt)
+def _b2b_note(windows_s=None, repeat_s=None):
+    """The back-to-back row's note: the windows whose median it is (or, from a JSON of before
+    run 44's change, the one repeat after the figure)."""
+    if windows_s and len(windows_s) == 1:
+        return "one window of back-to-back steps, one synchronisation"
+    if windows_s:
+        return (f"median of {len(windows_s)} windows of back-to-back steps, each one synchronisation ("
+                + ", ".join(f"{1e3 * w:.2f}" for w in windows_s) + " ms)")
+    return "mean of the steps dispatched back to back" + (f"; repeated {1e3 * repeat_s:.2f} ms" if repeat_s else "")
 
 ceil = (load("ceilings") or {}).get("results", {})
 device, versions = None, {}
@@ -301,8 +312,8 @@ for name in ("train_step", "train_step_cudnn", "quick_step"):
                 b2b = r["step_s_pipelined"]
                 add("train step", "jax", label + ", back to back", r["batch"], dtype,
                     1e3 * b2b, None, r["batch"] / b2b, tflop * r["batch"] / b2b / 1e12, peak_gib, r["compile_s"],
-                    f"mean of the steps dispatched back to back; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms"
-                    + (f"; repeated {1e3 * r['step_s_pipelined_repeat']:.2f} ms" if r.get("step_s_pipelined_repeat") else ""))
+                    _b2b_note(r.get("step_s_pipelined_windows"), r.get("step_s_pipelined_repeat"))
+                    + f"; one step's dispatch {1e3 * r['dispatch_s']:.1f} ms")
             pr = r.get("profile") or {}
             if "busy_ms" in pr:  # --profile-steps: where the device time went (bench/xprof_summary.py)
                 tot = pr["kernel_sum_ms"] or 1.0
@@ -333,7 +344,7 @@ for name in ("peer_train", "peer_train_compile"):
             b2b = r["back_to_back_ms"]
             add("train step", "torch", r["variant"] + ", back to back", r["batch"], r["dtype"], b2b, None,
                 r["batch"] / (b2b / 1e3), tflop * r["batch"] / (b2b / 1e3) / 1e12, r["peak_mem_gib"],
-                r["first_step_s"], "mean of the steps run back to back, one synchronisation")
+                r["first_step_s"], _b2b_note([w / 1e3 for w in r.get("back_to_back_windows_ms") or []]))
     for n in d.get("notes", []):
         rows.append(f"| train step | torch | note | | | | | | | | | | | {n[:200]} |")
 

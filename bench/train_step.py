@@ -16,13 +16,15 @@ the item's remat settings and ``train.batch_size=--batch``; creates the paramete
 optimizer state directly on device (``jax.jit(init, out_shardings=...)``); compiles the
 step (timed); runs ``--warmup`` steps, then ``--steps`` timed steps, each ended by
 ``block_until_ready`` ("step ms", the median, and "dispatch ms", the median time until the call
-returned), then ``--steps`` more dispatched back to back with one ``block_until_ready`` at the end
-("back to back ms", their mean: the rate of train.py's loop, which keeps one step in flight, so
-the host's dispatch overlaps the device's work), and that again ("b2b repeat ms": one 20-step
-mean is one sample, which a host stall moves; run 43's call 4 had its back-to-back mean 7.7 ms
-above its profile's window, with no repeat to tell); reads the device's peak memory; frees the state
-and times an ``--matmul``^3 bf16 matmul (the achievable peak of this device, measured in the
-same run).
+returned), then three windows of ``--steps`` steps each dispatched back to back with one
+``block_until_ready`` at the end (the rate of train.py's loop, which keeps one step in flight,
+so the host's dispatch overlaps the device's work): "back to back ms" is the median of the
+three windows' means, "b2b windows ms" the three (until run 44 the figure was the first window
+alone, then the first and a repeat: the first window after the synchronised steps ran 5.8 and
+13.3 ms above the second in two of run 44's four steps, within 0.6 ms in the other two, and run
+43's call 4 had a first mean 7.7 ms above its profile's window); reads the device's peak memory;
+frees the state and times an ``--matmul``^3 bf16 matmul (the achievable peak of this device,
+measured in the same run).
 
 FLOPs (per train step, "model FLOPs", no recompute) with B the batch, T_v = (448/14)^2 + 1
 vision tokens, N_v visual tokens after pixel shuffle, S = L + N_a decoder tokens (prompt
@@ -58,6 +60,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 RESULT_TAG = "BENCH_RESULT "
+BACK_TO_BACK_WINDOWS = 3  # "back to back ms" is the median of this many windows of --steps steps
 
 
 def parse_args(argv=None):
@@ -297,12 +300,16 @@ def run_child(args) -> dict:
     result["step_s"] = statistics.median(times)
     result["step_s_min"] = min(times)
     result["dispatch_s"] = statistics.median(dispatch)
-    state, result["step_s_pipelined"] = time_back_to_back(compiled, state, batch, args.steps)
-    state, result["step_s_pipelined_repeat"] = time_back_to_back(compiled, state, batch, args.steps)
+    windows = []
+    for _ in range(BACK_TO_BACK_WINDOWS):
+        state, s = time_back_to_back(compiled, state, batch, args.steps)
+        windows.append(s)
+    result["step_s_pipelined_windows"] = windows
+    result["step_s_pipelined"] = statistics.median(windows)
     result["peak_bytes"] = _peak_bytes(device)
     phase(f"median step {result['step_s'] * 1e3:.1f} ms (its dispatch {result['dispatch_s'] * 1e3:.1f} ms); "
-          f"back to back {result['step_s_pipelined'] * 1e3:.1f} ms a step, "
-          f"repeated {result['step_s_pipelined_repeat'] * 1e3:.1f}")
+          f"back to back {result['step_s_pipelined'] * 1e3:.1f} ms a step, the median of "
+          + ", ".join(f"{w * 1e3:.1f}" for w in windows))
     fl = model_flops_per_sample(cfg, ts.saved_shapes.params, decoder_tokens)
     result["model_flops"] = 3.0 * args.batch * sum(fl.values())
     result["flops_by_component"] = {k: 3.0 * args.batch * v for k, v in fl.items()}
@@ -407,7 +414,7 @@ def print_table(results: list[dict], args) -> None:
         print(f"{matmul}; model FLOPs/step {r0['model_flops'] / 1e9:.1f} GFLOP "
               f"(decoder tokens/sample {r0['decoder_tokens']})")
     # MFU here divides by the matmul measured in this process; peer_torch.py's by the vendor peak
-    cols = ["remat", "step ms", "back to back ms", "b2b repeat ms", "dispatch ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
+    cols = ["remat", "step ms", "back to back ms", "b2b windows ms", "dispatch ms", "samples/s", "tokens/s", "MFU vs matmul", "HFU(XLA)", "peak mem", "init s", "compile s"]
     rows = []
     errors = []
     for r in results:
@@ -416,7 +423,8 @@ def print_table(results: list[dict], args) -> None:
             errors.append(f"remat={r['remat']} error: {r['error']}")
             continue
         rows.append([r["remat"], f"{r['step_s'] * 1e3:.1f}", _ms(r.get("step_s_pipelined")),
-                     _ms(r.get("step_s_pipelined_repeat")), _ms(r.get("dispatch_s")), f"{r['samples_per_s']:.2f}",
+                     "/".join(f"{w * 1e3:.1f}" for w in r.get("step_s_pipelined_windows") or []) or "-",
+                     _ms(r.get("dispatch_s")), f"{r['samples_per_s']:.2f}",
                      f"{r['tokens_per_s']:.0f}", f"{100 * r['mfu']:.1f}%" if "mfu" in r else "-",
                      f"{100 * r['hfu_xla']:.1f}%" if r.get("hfu_xla") else "-",
                      _fmt_bytes(r["peak_bytes"]), f"{r.get('init_s', float('nan')):.1f}", f"{r['compile_s']:.1f}"])

@@ -62,6 +62,20 @@ def test_suite_latency_only_call_runs_only_the_latency_parts_and_returns_few_fil
     assert status["jax_latency"] == "0"
 
 
+def test_suite_gives_the_eager_peer_one_back_to_back_window_and_the_compiled_peer_three(tmp_path):
+    # the eager peer's two more windows (~22 s on an H100) would come out of the compiled peer's
+    # compile budget, which one of run 44's H100s already ran past
+    _run("suite.sh", tmp_path, SUITE_SKIP="train_step masks jax_latency peer_latency peer_latency_compile",
+         SUITE_CUDNN="0", SUITE_COMPILE="1")
+    calls = [line.split("\t")[0].split() for line in (tmp_path / "calls.log").read_text().splitlines()]
+    peers = [c for c in calls if c[0] == "bench/peer_torch.py"]
+    assert len(peers) == 2 and "--compile" not in peers[0] and "--compile" in peers[1]
+    assert peers[0][peers[0].index("--back-to-back-windows") + 1] == "1"
+    assert "--back-to-back-windows" not in peers[1]  # the default, 3
+    from bench import train_step
+    assert train_step.BACK_TO_BACK_WINDOWS == 3
+
+
 def test_suite_falls_back_to_quick_step_when_the_train_step_measured_nothing(tmp_path):
     # the stub prints no BENCH_RESULT line, as a train_step.py that failed in every child would
     _, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
@@ -305,7 +319,7 @@ def test_train_step_keeps_a_timing_its_child_printed_before_the_timeout(monkeypa
     assert len(kept) == 1 and kept[0]["step_s"] == PARTIAL_STEP["step_s"]
     assert kept[0]["cut"] == "timeout after 150 s, at: 146.9s measuring the matmul ceiling"
     row = next(ln for ln in out.splitlines() if ln.startswith("dots_attn"))
-    # step ms, back to back ms, its repeat and dispatch ms (not measured before the cut),
+    # step ms, back to back ms, its windows and dispatch ms (not measured before the cut),
     # samples/s; no MFU
     assert row.split()[1:6] == ["189.8", "-", "-", "-", "84.29"] and row.split()[7] == "-"
     assert "matmul not measured (cut)" in out and "cut after its timing" in out
@@ -326,15 +340,26 @@ def test_suite_summary_puts_the_back_to_back_rate_beside_the_synchronised_one(tm
     import json
 
     result = tmp_path / "result.txt"
+    windows = [0.1890, 0.1801, 0.1795]  # the median is the figure
     step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1801, "dispatch_s": 0.0093,
-            "step_s_pipelined_repeat": 0.1795}
+            "step_s_pipelined_windows": windows}
     result.write_text("BENCH_RESULT " + json.dumps(step) + "\n")
     out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
                   SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
     rows = [ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln]
     assert len(rows) == 2 and "| 189.80 |" in rows[0]
     assert "back to back" in rows[1] and "| 180.10 |" in rows[1] and "| 88.84 |" in rows[1]  # 16 / 0.1801
-    assert "one step's dispatch 9.3 ms; repeated 179.50 ms" in rows[1]  # the first pass is the figure
+    assert ("median of 3 windows of back-to-back steps, each one synchronisation (189.00, 180.10, 179.50 ms);"
+            " one step's dispatch 9.3 ms") in rows[1]
+    # a result of before the windows (run 44's JSON): the first mean and its repeat
+    del step["step_s_pipelined_windows"]
+    old = tmp_path / "old"
+    old.mkdir()
+    result.write_text("BENCH_RESULT " + json.dumps({**step, "step_s_pipelined_repeat": 0.1795}) + "\n")
+    out, _ = _run("suite.sh", old, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+                  SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result))
+    row = [ln for ln in (out / "summary.md").read_text().splitlines() if "remat=dots_attn" in ln][1]
+    assert "mean of the steps dispatched back to back; repeated 179.50 ms; one step's dispatch 9.3 ms" in row
 
 
 def test_back_to_back_timing_runs_every_step_and_returns_the_last_state():
@@ -375,7 +400,8 @@ def test_suite_summary_gives_the_ratio_to_each_peer_row_of_the_same_timing(tmp_p
            "dtype": "bfloat16 autocast, fp32 master", "p90_ms": 264.3, "model_tflops": 278.6,
            "mfu_pct": 28.2, "peak_mem_gib": 31.2, "first_step_s": 170.5, "loss": 1.41}
     peer = {"device": "FAKE GPU", "versions": {}, "notes": [], "rows": [
-        {**row, "variant": "torch.compile", "step_ms": 263.85, "samples_per_s": 60.64, "back_to_back_ms": 260.34}]}
+        {**row, "variant": "torch.compile", "step_ms": 263.85, "samples_per_s": 60.64, "back_to_back_ms": 260.34,
+         "back_to_back_windows_ms": [262.0, 260.34, 260.1]}]}
     (tmp_path / "peer.json").write_text(json.dumps(peer))
     out, _ = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train masks jax_latency peer_latency peer_latency_compile",
                   SUITE_CUDNN="0", SUITE_COMPILE="1", STUB_TRAIN_RESULT=str(result),
@@ -386,6 +412,8 @@ def test_suite_summary_gives_the_ratio_to_each_peer_row_of_the_same_timing(tmp_p
         "| train step | 16 | train_step.py, remat=dots_attn | 189.80 | torch.compile | 263.85 | 1.39x |",
         "| train step, back to back | 16 | train_step.py, remat=dots_attn, back to back | 190.90 | "
         "torch.compile, back to back | 260.34 | 1.36x |"]
+    peer_b2b = next(ln for ln in text.splitlines() if "| torch.compile, back to back |" in ln and "| torch |" in ln)
+    assert "median of 3 windows of back-to-back steps, each one synchronisation (262.00, 260.34, 260.10 ms)" in peer_b2b
 
 
 def test_short_triton_part_is_the_kept_part_with_the_block_level_rewriter(tmp_path):
