@@ -5,7 +5,8 @@ ran (the bytes each instruction reads and writes, bench/hlo_traffic.py) and prin
 kernels outside matmuls, attention and convolutions, the rate each achieved and its time over
 what its bytes take at ``--bandwidth``. A fusion far below the rate its neighbours reach is
 worth reading in the HLO: run 43's token-embedding update ran at ~1.6 TB/s, unvectorised, where
-the other updates ran at ~2.8 (training.global_sum_of_squares).
+the other updates ran at ~2.8 (training.global_sum_of_squares). A third table counts the kernels
+whose calls each move under ``--small-bytes`` (1 MB): their time is launch and tail, by group.
 
     python bench/fusion_bandwidth.py TRACE_DIR --steps 2 --bandwidth 2.84e12
 
@@ -65,7 +66,7 @@ def op_group(op_name: str) -> str:
     return "/".join(parts[-3:]) or "(no op_name)"
 
 
-def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
+def format_rows(rows: list[dict], bandwidth: float, top: int, small_bytes: float = 1e6) -> str:
     other = [{**r, "excess": r["ms"] - r["bytes"] / bandwidth * 1e3}
              for r in rows if r["class"] not in BANDWIDTH_BOUND]
     ms = sum(r["ms"] for r in other)
@@ -93,6 +94,21 @@ def format_rows(rows: list[dict], bandwidth: float, top: int) -> str:
             "| op group | calls / step | ms / step | GB / step | TB/s | over ms |", "|---|---:|---:|---:|---:|---:|"]
     for name, (n, ms_, b, ex) in sorted(groups.items(), key=lambda kv: -kv[1][3])[:top]:
         out.append(f"| `{name}` | {n:.0f} | {ms_:.3f} | {b / 1e9:.3f} | {b / ms_ / 1e9 if ms_ else 0:.2f} | {ex:.3f} |")
+    # kernels whose calls each move under small_bytes: their time is the launch and the tail, not
+    # the bytes (run 43's call 4: ~1000 a step of ~2 us, the second passes of column sums)
+    small = [r for r in other if r["calls"] and r["bytes"] / r["calls"] < small_bytes]
+    n_small = sum(r["calls"] for r in small)
+    ms_small = sum(r["ms"] for r in small)
+    out += ["", f"kernels under {small_bytes / 1e6:g} MB a call: {n_small:.0f} calls a step, {ms_small:.3f} ms"
+            + (f" ({1e3 * ms_small / n_small:.2f} us a call)" if n_small else "")
+            + f"; top {top} groups by time", "| op group | calls / step | ms / step |", "|---|---:|---:|"]
+    sgroups = collections.defaultdict(lambda: [0, 0.0])
+    for r in small:
+        g = sgroups[op_group(r["op_name"])]
+        g[0] += r["calls"]
+        g[1] += r["ms"]
+    for name, (n, ms_) in sorted(sgroups.items(), key=lambda kv: -kv[1][1])[:top]:
+        out.append(f"| `{name}` | {n:.0f} | {ms_:.3f} |")
     return "\n".join(out)
 
 
@@ -106,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--bandwidth", type=float, required=True,
                    help="bytes/s to compare with: the card's measured copy rate (the suite's ceilings)")
     p.add_argument("--top", type=int, default=30)
+    p.add_argument("--small-bytes", type=float, default=1e6,
+                   help="a kernel whose calls each move fewer bytes is counted as launch-bound")
     a = p.parse_args(argv)
     hlo = pathlib.Path(a.hlo) if a.hlo else pathlib.Path(a.trace_dir) / HLO_FILE
     if not hlo.is_file():
@@ -118,7 +136,7 @@ def main(argv=None) -> int:
     if not on_device:
         p.error(f"{xspace} has no device plane: a GPU trace is needed")
     print(f"fusion_bandwidth: {xspace}, {a.steps} step(s)")
-    print(format_rows(kernel_rows(events, read_hlo(str(hlo)), a.steps), a.bandwidth, a.top))
+    print(format_rows(kernel_rows(events, read_hlo(str(hlo)), a.steps), a.bandwidth, a.top, a.small_bytes))
     return 0
 
 

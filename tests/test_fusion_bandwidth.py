@@ -58,5 +58,18 @@ def test_kernels_are_grouped_by_what_their_op_names_say_they_do():
     rows = fb.kernel_rows(events, HLO, steps=1)
     text = fb.format_rows(rows, bandwidth=262148 / 1e-3, top=5)
     # the probe's two async memcpys are one group: 8 calls, 8 ms, none of it over the rate
-    group_rows = text.split("groups (the op_name's last scopes)")[1].splitlines()[3:]
+    group_rows = text.split("groups (the op_name's last scopes)")[1].split("\n\n")[0].splitlines()[3:]
     assert len(group_rows) == 1 and "| 8 | 8.000 |" in group_rows[0] and group_rows[0].endswith("| 0.000 |")
+
+
+def test_kernels_under_the_small_size_are_counted_apart_as_launch_bound():
+    # a step: the probe's loop_add_fusion (8 bytes a call) 3 calls of 2 us, its async memcpy
+    # (262148 bytes a call) 1 call of 1 ms
+    events = [(0.0, 2000.0, "loop_add_fusion", "")] * 6 + [(0.0, 1e6, "fusion-start", "")] * 2
+    rows = fb.kernel_rows(events, HLO, steps=2)
+    text = fb.format_rows(rows, bandwidth=1e12, top=5, small_bytes=1000)
+    small = text.split("kernels under 0.001 MB a call: ")[1].splitlines()
+    assert small[0] == "3 calls a step, 0.006 ms (2.00 us a call); top 5 groups by time"
+    assert len(small) == 3 + 1 and small[3].endswith("| 3 | 0.006 |")  # one group, the add's
+    # at the default 1 MB both are small
+    assert "kernels under 1 MB a call: 4 calls a step, 1.006 ms" in fb.format_rows(rows, 1e12, 5)
