@@ -8,10 +8,10 @@ the forward (fc1's bias add and the GELU) and the backward (the GELU's derivativ
 incoming gradient, fused with fc1's bias gradient, a column sum). This script times each form on
 its own so that what costs the time (the erf's arithmetic or the column sum) can be read off:
 
-  fwd erf          y = a + b; x Phi(x), Phi through erf (what ``activations.gelu_exact`` runs)
+  fwd erf          y = a + b; ``activations.gelu_exact(y)``, x Phi(x) with Phi through erf
   fwd shared-exp   the same with Phi from one exp and a rational in t = 1 / (1 + p |x| / sqrt 2)
                    (Abramowitz and Stegun 7.1.26, |error of erf| <= 1.5e-7)
-  bwd erf + db     g (Phi(x) + x phi(x)) and its column sum (what the step runs)
+  bwd erf + db     gelu_exact's backward, g (Phi(x) + x phi(x)), and its column sum (the step's)
   bwd erf          the same without the column sum
   bwd erf + db as a product with ones    the column sum as a (1, rows) x (rows, width) product
   bwd shared-exp + db / bwd shared-exp   with Phi and phi from one exp (phi needs it anyway)
@@ -65,18 +65,17 @@ def forms():
     def pre(a, b):
         return (a + b[None, :]).astype(f32)
 
+    from mw_jax.activations import gelu_exact  # the model's, so the timed form cannot drift from it
+
     def fwd_erf(a, b, g):
-        x = pre(a, b)
-        return (x * cdf_erf(x)).astype(bf16)
+        return gelu_exact(a + b[None, :])
 
     def fwd_shared(a, b, g):
         x = pre(a, b)
         return (x * cdf_and_pdf_shared_exp(x)[0]).astype(bf16)
 
     def bwd_erf(a, b, g):
-        x = pre(a, b)
-        pdf = jnp.exp(-0.5 * x * x) * INV_SQRT_2PI
-        return (g.astype(f32) * (cdf_erf(x) + x * pdf)).astype(bf16)
+        return jax.vjp(gelu_exact, a + b[None, :])[1](g)[0]
 
     def bwd_shared(a, b, g):
         x = pre(a, b)
