@@ -2,7 +2,8 @@
 # Benchmark suite for issue #7, in ONE GPU call (< 9 minutes on an H100):
 #   ceilings -> mw_jax train step -> peer train (eager) -> mw_jax latency -> peer latency (eager)
 #   -> masks (if bench/masks.py exists) -> mw_jax train step with cuDNN ViT attention
-#   -> peer torch.compile train / latency (if time is left)
+#   -> peer torch.compile train / latency (if time is left) -> the loader (bench/loader.py, on the
+#   host's CPU, if >= 60 s are left)
 # then one combined markdown table (card, versions) printed last, and the ratio of mw_jax's
 # fastest row to each peer row of the same part, batch and timing (synchronised or back to back).
 #
@@ -28,6 +29,8 @@
 #   SUITE_TRAIN_CAP=240     seconds for the train_step part (all its remat children, profiles included)
 #   SUITE_MASKS_ARGS        arguments for bench/masks.py when it exists (default: none)
 #   SUITE_MASKS_CAP=150     seconds for the masks part
+#   SUITE_LOADER_CAP=120    seconds for the loader part (last; runs only if >= 60 s are left)
+#   SUITE_LOADER_ARGS       more arguments for bench/loader.py (e.g. --data DIR of a dataset)
 #   SUITE_LAT_PARAM_DTYPES=bfloat16   mw_jax latency parameter dtypes (e.g. bfloat16,float32)
 #   SUITE_LAT_ARGS=""                 config overrides for the mw_jax latency (e.g. model.vision.attention_impl=cudnn)
 #   SUITE_JAX_SAMPLERS=stepwise,hoisted  mw_jax sampler forms (policy_latency.py --sampler)
@@ -205,6 +208,17 @@ if [ "$COMPILE" != 0 ]; then
   fi
 fi
 
+# last, so that it takes nothing from the parts above: the loader on this host's CPU (a small
+# dataset generated first, masks on the CPU too), issue #7's "loader >= 3x the step's consumption"
+L=$(left)
+if [ -f bench/loader.py ] && { skipped loader || [ "$L" -ge 60 ]; }; then
+  export MUJOCO_GL=${MUJOCO_GL:-egl}
+  JAX_PLATFORMS=cpu run_part loader "${SUITE_LOADER_CAP:-120}" 0 "$PY" bench/loader.py --config "$CONFIG" \
+    --batch "$SUITE_BATCH" --json "$OUTDIR/loader.json" ${SUITE_LOADER_ARGS:-}
+elif [ -f bench/loader.py ]; then
+  printf 'loader\tskipped\t0\tonly %ss left (needs 60)\n' "$L" >> "$STATUS"
+fi
+
 echo "suite parts done in $(( $(date +%s) - START ))s"
 "$PY" - "$OUTDIR" "$CONFIG" <<'PYEOF' | tee "$OUTDIR/summary.md"
 import json, os, re, sys
@@ -380,6 +394,21 @@ if "masks" in status:
     if not body:
         tail = (last[0] if last else "").replace("|", "/")[:150]
         rows.append(f"| masks | jax | bench/masks.py | | | | | | | | | | | {st('masks')}; see masks.log; {tail} |")
+
+ld = load("loader")
+if ld:  # its samples/s against the fastest mw_jax train step's consumption (batch / step time)
+    steps = [(med, b) for part, impl, _, b, med in timed if part == "train step" and impl == "jax"]
+    ratio = ""
+    if steps:
+        med, b = min(steps)
+        use = b / (med / 1e3)
+        ratio = f"; {ld['samples_per_s'] / use:.0f}x the fastest mw_jax step's {use:.1f} samples/s"
+    rows.append(f"| loader | numpy | bench/loader.py, {ld.get('cpus')} CPUs | {ld['batch']} | uint8 "
+                f"{ld['image_size']} px | | | {ld['samples_per_s']:.0f} | | | | | {f(ld.get('generate_s'))} | "
+                f"{st('loader')}; median of " + ", ".join(f"{x:.0f}" for x in ld["samples_per_s_all"])
+                + f" samples/s{ratio} |")
+elif "loader" in status:
+    rows.append(f"| loader | numpy | bench/loader.py | | | | | | | | | | | {st('loader')}; see loader.log |")
 
 print()
 print(f"## mw_jax vs PyTorch peer — {device}")

@@ -27,6 +27,12 @@ def _stub(tmp_path):
                     'if [ "$1" = bench/peer_torch.py ] && [ -n "${STUB_PEER_RESULT:-}" ]; then\n'
                     '  prev=; for a in "$@"; do [ "$prev" = --json ] && cp "$STUB_PEER_RESULT" "$a"; prev=$a; done\n'
                     'fi\n'
+                    # a loader.py result, likewise, and the platform it was given
+                    'if [ "$1" = bench/loader.py ]; then echo "JAX_PLATFORMS=${JAX_PLATFORMS:-}" >> "$(dirname "$0")/loader_env.log"\n'
+                    '  if [ -n "${STUB_LOADER_RESULT:-}" ]; then\n'
+                    '    prev=; for a in "$@"; do [ "$prev" = --json ] && cp "$STUB_LOADER_RESULT" "$a"; prev=$a; done\n'
+                    '  fi\n'
+                    'fi\n'
                     'echo "stub ran $1"\n')  # into the part's log
     stub.chmod(0o755)
     return stub, log
@@ -51,7 +57,8 @@ def test_suite_latency_only_call_runs_only_the_latency_parts_and_returns_few_fil
                         SUITE_CUDNN="0", SUITE_COMPILE="0")
     # and no bench/quick_step.py: a skipped train_step must not pull in its fallback (a full-size
     # step of up to 180 s)
-    assert scripts == ["bench/ceilings.py", "bench/policy_latency.py", "bench/peer_torch.py"]
+    # then the loader, last, in the time left (on the host's CPU)
+    assert scripts == ["bench/ceilings.py", "bench/policy_latency.py", "bench/peer_torch.py", "bench/loader.py"]
     returned = sorted(p.name for p in out.iterdir())
     assert returned == ["status.tsv", "suite.tgz", "summary.md"]  # a device call returns 8 at most
     with tarfile.open(out / "suite.tgz") as tar:
@@ -76,9 +83,37 @@ def test_suite_gives_the_eager_peer_one_back_to_back_window_and_the_compiled_pee
     assert train_step.BACK_TO_BACK_WINDOWS == 3
 
 
+def test_suite_runs_the_loader_last_on_the_cpu_and_puts_its_multiple_of_the_step_in_the_table(tmp_path):
+    import json
+
+    result = tmp_path / "result.txt"
+    step = {**PARTIAL_STEP, "partial": False, "step_s_pipelined": 0.1801, "dispatch_s": 0.0093}
+    result.write_text("BENCH_RESULT " + json.dumps(step) + "\n")
+    loader = tmp_path / "loader.json"
+    loader.write_text(json.dumps({"samples_per_s": 17800.0, "samples_per_s_all": [17000.0, 17800.0, 18100.0],
+                                  "batch": 16, "image_size": 224, "cpus": 16, "generate_s": 41.2}))
+    out, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+                        SUITE_CUDNN="0", SUITE_COMPILE="0", STUB_TRAIN_RESULT=str(result),
+                        STUB_LOADER_RESULT=str(loader))
+    assert scripts[-1] == "bench/loader.py"
+    assert (tmp_path / "loader_env.log").read_text().split() == ["JAX_PLATFORMS=cpu"]  # not the GPU
+    row = next(ln for ln in (out / "summary.md").read_text().splitlines() if ln.startswith("| loader |"))
+    # the fastest mw_jax row is the back-to-back one: 16 / 0.1801 s = 88.8 samples/s
+    assert "| bench/loader.py, 16 CPUs | 16 | uint8 224 px |" in row and "| 17800 |" in row
+    assert "median of 17000, 17800, 18100 samples/s; 200x the fastest mw_jax step's 88.8 samples/s" in row
+    # skipped, it leaves a status line and no row
+    skip = tmp_path / "skip"
+    skip.mkdir()
+    out, scripts = _run("suite.sh", skip, SUITE_CUDNN="0", SUITE_COMPILE="0",
+                        SUITE_SKIP="train_step peer_train peer_train_compile masks jax_latency peer_latency loader")
+    assert "bench/loader.py" not in scripts
+    status = dict(line.split("\t")[:2] for line in (out / "status.tsv").read_text().splitlines())
+    assert status["loader"] == "skipped"
+
+
 def test_suite_falls_back_to_quick_step_when_the_train_step_measured_nothing(tmp_path):
     # the stub prints no BENCH_RESULT line, as a train_step.py that failed in every child would
-    _, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency",
+    _, scripts = _run("suite.sh", tmp_path, SUITE_SKIP="peer_train peer_train_compile masks jax_latency peer_latency loader",
                       SUITE_CUDNN="0", SUITE_COMPILE="0")
     assert scripts == ["bench/ceilings.py", "bench/train_step.py", "bench/quick_step.py"]
 
