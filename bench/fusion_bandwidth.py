@@ -66,6 +66,16 @@ def op_group(op_name: str) -> str:
     return "/".join(parts[-3:]) or "(no op_name)"
 
 
+def _by_group(rows: list[dict]) -> dict[str, list]:
+    """{op group: [calls, ms, bytes, excess]} summed over ``rows``."""
+    groups = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
+    for r in rows:
+        g = groups[op_group(r["op_name"])]
+        for i, k in enumerate(("calls", "ms", "bytes", "excess")):
+            g[i] += r[k]
+    return groups
+
+
 def format_rows(rows: list[dict], bandwidth: float, top: int, small_bytes: float = 1e6) -> str:
     other = [{**r, "excess": r["ms"] - r["bytes"] / bandwidth * 1e3}
              for r in rows if r["class"] not in BANDWIDTH_BOUND]
@@ -83,13 +93,7 @@ def format_rows(rows: list[dict], bandwidth: float, top: int, small_bytes: float
         name = _without_jit(r["op_name"])
         out.append(f"| `{r['kernel']}` | {r['class']} | `{r['type'][:40]}` | {r['calls']:.0f} | {r['ms']:.3f} | "
                    f"{r['bytes'] / 1e9:.3f} | {rate:.2f} | {r['excess']:.3f} | `{name[-70:]}` |")
-    groups = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
-    for r in other:
-        g = groups[op_group(r["op_name"])]
-        g[0] += r["calls"]
-        g[1] += r["ms"]
-        g[2] += r["bytes"]
-        g[3] += r["excess"]
+    groups = _by_group(other)
     out += ["", f"top {top} groups (the op_name's last scopes) by time over the bandwidth",
             "| op group | calls / step | ms / step | GB / step | TB/s | over ms |", "|---|---:|---:|---:|---:|---:|"]
     for name, (n, ms_, b, ex) in sorted(groups.items(), key=lambda kv: -kv[1][3])[:top]:
@@ -102,12 +106,7 @@ def format_rows(rows: list[dict], bandwidth: float, top: int, small_bytes: float
     out += ["", f"kernels under {small_bytes / 1e6:g} MB a call: {n_small:.0f} calls a step, {ms_small:.3f} ms"
             + (f" ({1e3 * ms_small / n_small:.2f} us a call)" if n_small else "")
             + f"; top {top} groups by time", "| op group | calls / step | ms / step |", "|---|---:|---:|"]
-    sgroups = collections.defaultdict(lambda: [0, 0.0])
-    for r in small:
-        g = sgroups[op_group(r["op_name"])]
-        g[0] += r["calls"]
-        g[1] += r["ms"]
-    for name, (n, ms_) in sorted(sgroups.items(), key=lambda kv: -kv[1][1])[:top]:
+    for name, (n, ms_, _, _) in sorted(_by_group(small).items(), key=lambda kv: -kv[1][1])[:top]:
         out.append(f"| `{name}` | {n:.0f} | {ms_:.3f} |")
     return "\n".join(out)
 

@@ -40,8 +40,9 @@ AS_A = (0.254829592, -0.284496736, 1.421413741, -1.453152027, 1.061405429)
 
 
 def cdf_erf(xf):
-    import jax
-    return 0.5 + 0.5 * jax.lax.erf(xf * INV_SQRT2)
+    """Phi(x) of a float32 x as the model computes it (``mw_jax.activations``)."""
+    from mw_jax.activations import _cdf
+    return _cdf(xf)
 
 
 def cdf_and_pdf_shared_exp(xf):

@@ -172,20 +172,15 @@ def main():
         env.close()
 
     if args.loader:
+        from bench.loader import measure
         from mw_jax.config import load_config
-        from mw_jax.dataset import MetaWorldDataset, make_loader
+        from mw_jax.dataset import MetaWorldDataset
 
         ds = MetaWorldDataset(args.loader)
         cfg = load_config(args.config, [f"data.path={args.loader}", f"data.image_size={ds.image_size}",
                                         f"data.mask_resolution={ds.mask_resolution}"])
-        it = make_loader(ds, cfg, cfg.train.batch_size, seed=0,
-                         prompt_fn=lambda s: (np.arange(8, dtype=np.int32), np.ones(8, bool)))
-        next(it)
-        t = time.perf_counter()
-        for _ in range(50):
-            next(it)
-        print(f"loader: {50 * cfg.train.batch_size / (time.perf_counter() - t):.0f} samples/s "
-              f"({ds.image_size}px, batch {cfg.train.batch_size})")
+        r = measure(cfg, cfg.train.batch_size, batches=50, repeats=1, prompt_tokens=8)
+        print(f"loader: {r['samples_per_s']:.0f} samples/s ({ds.image_size}px, batch {cfg.train.batch_size})")
 
     print_table(rows)
 
