@@ -206,11 +206,12 @@ run_part() {  # one part by name (the parts are run in the order SHORT_PARTS giv
       part train_step_options_cast 330 "$PY" bench/train_step.py --config "$CONFIG" --remat dots,dots_attn \
         --batch "$B" --steps 10 --timeout 160 model.vision.attention_impl=cudnn train.mu_dtype=bfloat16 train.cast_params=bf16_kernels ;;
     options_tests)
-      # no -x, and -rf: run 34's -x stopped at the first failure and hid five more. 420 s: the
+      # no -x, and -rf: run 34's -x stopped at the first failure and hid five more. 480 s: the
       # 47 tests took 216 s of pytest on one H200 (run 35) and did not finish in 240 s on another
       # (its log was test_remat_attention.log until run 42, after the first file); the 61 took
-      # 316.8 s on run 43's H100 and ran past 330 s, one test short, on run 44's
-      part options_tests 420 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
+      # 316.8 s on run 43's H100, ran past 330 s, one test short, on run 44's, and took 394.9 s
+      # on run 45's H200
+      part options_tests 480 "$PY" -m pytest -q -rf tests/test_remat_attention.py tests/test_attention_impl.py \
         tests/test_decoder_attention.py tests/test_dit_kernels.py tests/test_bf16_error.py tests/test_vision_options.py ;;
     decoder_cudnn)
       profiled_step train_step_decoder_cudnn model.vision.attention_impl=cudnn model.decoder.attention_impl=cudnn
