@@ -42,7 +42,7 @@ _ROOT = Path(__file__).resolve().parents[1]
 if str(_ROOT) not in sys.path:
     sys.path.insert(0, str(_ROOT))
 
-from bench.flops import decoder_tokens, vision_tokens  # noqa: E402
+from bench.flops import decoder_tokens, dit_tokens  # noqa: E402
 from mw_jax.config import Config, load_config  # noqa: E402
 
 COPY_TBPS_H100 = 2.84  # run 43's H100 (docs/PERFORMANCE.md, "What limits each figure")
@@ -50,17 +50,8 @@ TARGET_RATIO = 1.5  # issue #7: >= 1.5x the peer's step rate
 
 
 def step_vision_tokens(cfg: Config) -> int:
-    """T_v as the train step runs the ViT: an odd count is padded by one row under cuDNN."""
-    t = vision_tokens(cfg)
-    if cfg.model.vision.attention_impl == "cudnn" and t % 2:
-        t += 1
-    return t
-
-
-def dit_tokens(cfg: Config) -> int:
-    m = cfg.model
-    n_ctx = m.aimg.num_queries + (m.aimg.num_queries if (m.use_aimg and not m.use_hrc) else 0)
-    return m.action_horizon + (n_ctx if m.dit.condition == "prefix" else 0)
+    """T_v as the train step runs the ViT (``VisionConfig.tower_tokens``: padded under cuDNN)."""
+    return cfg.model.vision.tower_tokens
 
 
 def mlps(cfg: Config, batch: int) -> list[dict]:
@@ -90,8 +81,7 @@ def bound(cfg: Config, batch: int, bandwidth: float, act_bytes: int = 2) -> list
     rows = []
     for mlp in mlps(cfg, batch):
         b = saved_bytes(mlp, act_bytes)
-        total = b["forward"] + b["backward"]
-        rows.append({**mlp, **b, "bytes": total, "ms": 1e3 * total / bandwidth})
+        rows.append({**mlp, **b, "ms": 1e3 * (b["forward"] + b["backward"]) / bandwidth})
     return rows
 
 
@@ -133,11 +123,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{sum(r['backward'] for r in rows) / 1e9:.2f} | **{total_ms:.2f}** |")
     if args.step_ms is not None:
         g = gap_to_target(args.step_ms, args.peer_ms)
-        print(f"step {args.step_ms:.2f} ms against the peer's {args.peer_ms:.2f}: {g['ratio']:.3f}x; "
-              f"{TARGET_RATIO}x is a {g['target_ms']:.2f} ms step, {g['gap_ms']:.2f} ms away; "
-              f"the bound covers {100 * total_ms / g['gap_ms']:.0f}% of that" if g["gap_ms"] > 0 else
-              f"step {args.step_ms:.2f} ms against the peer's {args.peer_ms:.2f}: {g['ratio']:.3f}x, "
-              f"at or past {TARGET_RATIO}x")
+        head = f"step {args.step_ms:.2f} ms against the peer's {args.peer_ms:.2f}: {g['ratio']:.3f}x"
+        if g["gap_ms"] > 0:
+            print(f"{head}; {TARGET_RATIO}x is a {g['target_ms']:.2f} ms step, {g['gap_ms']:.2f} ms away; "
+                  f"the bound covers {100 * total_ms / g['gap_ms']:.0f}% of that")
+        else:
+            print(f"{head}, at or past {TARGET_RATIO}x")
     return 0
 
 

@@ -79,15 +79,27 @@ def _attn(s_q: int, s_k: int, width: int) -> int:
     return 4 * s_q * s_k * width
 
 
+def dit_context_tokens(cfg: Config) -> int:
+    """The DiT's context tokens: the action tokens, and the motion tokens too without HRC."""
+    m = cfg.model
+    return m.aimg.num_queries + (m.aimg.num_queries if (m.use_aimg and not m.use_hrc) else 0)
+
+
+def dit_tokens(cfg: Config) -> int:
+    """T: the tokens the DiT's blocks run on (the horizon, plus the context under "prefix")."""
+    m = cfg.model
+    return m.action_horizon + (dit_context_tokens(cfg) if m.dit.condition == "prefix" else 0)
+
+
 def dit_flops(cfg: Config) -> int:
     """One evaluation of the action DiT (one Euler step, or the one training call)."""
     m = cfg.model
     d = m.dit
     W, H, A, D, Wp = d.width, m.action_horizon, m.action_dim, m.decoder.hidden_size, m.proprio_width
-    n_ctx = m.aimg.num_queries + (m.aimg.num_queries if (m.use_aimg and not m.use_hrc) else 0)
+    n_ctx = dit_context_tokens(cfg)
     f = _lin(H, A, W) + _lin(n_ctx, D, W)  # action_in, context_in
     f += _lin(1, TIMESTEP_FEATURES, W) + _lin(1, W, W) + _lin(1, Wp, W)  # time MLP, proprio_in
-    T = n_ctx + H if d.condition == "prefix" else H
+    T = dit_tokens(cfg)
     per_block = _lin(1, W, 6 * W)  # adaLN
     per_block += 4 * _lin(T, W, W) + _attn(T, T, W)  # self-attention q, k, v, out
     per_block += _lin(T, W, d.mlp_ratio * W) + _lin(T, d.mlp_ratio * W, W)  # MLP

@@ -102,6 +102,13 @@ class VisionConfig:
     def grid(self) -> int:
         return self.image_size // self.patch_size
 
+    @property
+    def tower_tokens(self) -> int:
+        """Rows the blocks run on: CLS + grid^2, padded by one to even under cuDNN attention
+        (mw_jax.vision.InternViT's ``pad_odd`` default)."""
+        t = 1 + self.grid ** 2
+        return t + (t % 2) * (self.attention_impl == "cudnn")
+
 
 @dataclasses.dataclass(frozen=True)
 class ProjectorConfig:

@@ -339,9 +339,9 @@ class InternViT(nn.Module):
         cls = jnp.broadcast_to(self.cls_token.astype(self.dtype), (b, 1, x.shape[-1]))
         x = jnp.concatenate([cls, x], axis=1) + self.position_embedding.astype(self.dtype)
         t = x.shape[1]
-        pad_odd = self.cfg.attention_impl == "cudnn" if self.pad_odd is None else self.pad_odd
-        if pad_odd and t % 2:
-            x = jnp.pad(x, ((0, 0), (0, 1), (0, 0)))
+        rows = self.cfg.tower_tokens if self.pad_odd is None else t + int(self.pad_odd and t % 2)
+        if rows > t:
+            x = jnp.pad(x, ((0, 0), (0, rows - t), (0, 0)))
         if self.scan:
             x, _ = self.layers(x)
         else:
